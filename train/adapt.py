@@ -21,10 +21,11 @@ Methods (paper III-A.3, III-B; DESIGN.md section 7):
   when ``udabp_warmup``.
 
 IMN is available to every adapting method. Besides the end-to-end gradient it gets through the
-alignment losses, it is trained by a 1-D optimal transport (quantile) loss between the mapped
-target intensities and the source intensities (``imn_weight``, default 1; 0 gives the paper's
-end-to-end-only IMN). Without it IMN would receive no gradient at all in the ablation's M3/M4
-(IMN without MS-FSOT).
+alignment losses, it is trained to regress the monotone 1-D optimal transport map of the target
+intensities onto the source's (histogram matching within the batch; ``imn_weight``, default 1; 0
+gives the paper's end-to-end-only IMN). Without it IMN would receive no gradient at all in the
+ablation's M3/M4 (IMN without MS-FSOT). Its affine part is a running least-squares fit of that
+map (like batch-norm statistics), the encoder-decoder learns the rest by gradient.
 
 Knobs read with defaults where TrainConfig does not have them (yet): ``ot_max_samples`` (1024,
 the cap on samples per domain and scale; IAS then gives every pair ``cap // pairs`` samples),
@@ -59,6 +60,7 @@ __all__ = [
     "dann_lambda",
     "entropy_loss",
     "grad_reverse",
+    "histogram_matched",
     "log_euclidean_coral",
     "sym_logm",
 ]
@@ -74,8 +76,9 @@ NO_ADAPTER = ("source-only", "oracle")
 class IntensityMappingNet(nn.Module):
     """A small encoder-decoder predicting a residual for the intensity channel (paper III-A.3).
 
-    Two downsampling levels (width by 2, then both by 2) and a U-Net style decoder; the last
-    convolution starts at zero, so IMN starts as the identity map I_t->s = I_t.
+    Two downsampling levels (width by 2, then both by 2) and a U-Net style decoder, plus a
+    pointwise affine term; the last convolution and the affine term start at zero, so IMN starts
+    as the identity map I_t->s = I_t.
 
     Args:
         width: channels of the first level (the second has twice as many).
@@ -92,6 +95,14 @@ class IntensityMappingNet(nn.Module):
         self.out = nn.Conv2d(w, 1, 1)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
+        # A pointwise affine calibration, gain * I + shift, in front of the encoder-decoder: a
+        # sensor's intensity curve is mostly per return, and a gradient step cannot move it far
+        # (nuScenes' intensities sit about 3 standard deviations below KITTI's). It is fitted,
+        # like batch-norm statistics, as a running least-squares fit of the monotone transport
+        # map (``fit_affine``); the convolutions learn what is left by gradient.
+        self.register_buffer("gain", torch.ones(()))
+        self.register_buffer("shift", torch.zeros(()))
+        self.register_buffer("fits", torch.zeros((), dtype=torch.long))
 
     def forward(self, intensity: torch.Tensor) -> torch.Tensor:
         """The residual IMN(I_t).
@@ -102,26 +113,78 @@ class IntensityMappingNet(nn.Module):
         Returns:
             (B, 1, H, W) residual to add to it.
         """
-        e1 = self.enc1(intensity)
+        calibrated = self.gain * intensity + self.shift
+        e1 = self.enc1(calibrated)
         e2 = self.enc2(e1)
         e3 = self.enc3(e2)
         d2 = F.interpolate(e3, size=e2.shape[-2:], mode="bilinear", align_corners=False)
         d2 = self.dec2(torch.cat([d2, e2], 1))
         d1 = F.interpolate(d2, size=e1.shape[-2:], mode="bilinear", align_corners=False)
         d1 = self.dec1(torch.cat([d1, e1], 1))
-        return self.out(d1)
+        return calibrated - intensity + self.out(d1)
+
+    @torch.no_grad()
+    def fit_affine(self, raw: torch.Tensor, goal: torch.Tensor, momentum: float = 0.1) -> None:
+        """Move the affine calibration towards the least-squares fit goal ~ gain * raw + shift.
+
+        The first fit is taken whole, later ones as a running average with ``momentum``. The
+        buffers are replaced, never changed in place (autograd may hold the old ones).
+
+        Args:
+            raw: (N,) target intensities (normalised as the model sees them).
+            goal: (N,) what they should become (``histogram_matched``).
+        """
+        if raw.numel() < 2:
+            return
+        raw, goal = raw.float(), goal.float()
+        var = raw.var(unbiased=False)
+        cov = ((raw - raw.mean()) * (goal - goal.mean())).mean()
+        gain = cov / var if var > 1e-12 else torch.ones_like(var)
+        shift = goal.mean() - gain * raw.mean()
+        m = 1.0 if int(self.fits) == 0 else momentum
+        self.gain = torch.lerp(self.gain, gain.to(self.gain), m)
+        self.shift = torch.lerp(self.shift, shift.to(self.shift), m)
+        self.fits = self.fits + 1
 
 
-def _quantile_loss(mapped: torch.Tensor, reference: torch.Tensor, n_q: int = 256) -> torch.Tensor:
-    # 1-D optimal transport between two samples = squared differences of matched quantiles.
-    if mapped.numel() == 0 or reference.numel() == 0:
+def histogram_matched(original: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """The monotone 1-D transport map of ``original`` onto ``reference``'s distribution.
+
+    Each value goes to the reference quantile at its own mid-rank (ties share one rank, so equal
+    inputs get equal outputs): F_ref^-1(F_orig(x)), estimated on the two samples. This is the
+    optimal transport map between two 1-D distributions, so it moves every intensity as little as
+    the distribution change allows and keeps their order.
+
+    Args:
+        original: (N,) values to map.
+        reference: (M,) samples of the distribution to map onto.
+
+    Returns:
+        (N,) mapped values, without gradient.
+    """
+    original, reference = original.detach(), reference.detach()
+    n, m = original.numel(), reference.numel()
+    if n == 0 or m == 0:
+        return original.clone()
+    ordered = original.sort().values
+    lo = torch.searchsorted(ordered, original, side="left")
+    hi = torch.searchsorted(ordered, original, side="right")
+    fraction = (lo + hi - 1).to(original.dtype) / (2 * max(n - 1, 1))
+    ref = reference.sort().values
+    pos = fraction.clamp(0, 1) * (m - 1)
+    below = pos.floor().long()
+    above = (below + 1).clamp(max=m - 1)
+    w = pos - below.to(pos.dtype)
+    return ref[below] * (1 - w) + ref[above] * w
+
+
+def _intensity_loss(mapped: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    # Regression of IMN's output onto the monotone transport map of the target intensities to
+    # the source's. Matching only the marginal distribution (sorting the *outputs*) lets IMN
+    # permute intensities between pixels, e.g. give the road the brightness of the cars.
+    if mapped.numel() == 0:
         return mapped.sum() * 0.0
-    q = torch.linspace(0.0, 1.0, n_q, device=mapped.device)
-    ia = (q * (mapped.numel() - 1)).round().long()
-    ib = (q * (reference.numel() - 1)).round().long()
-    qa = mapped.sort().values[ia]
-    qb = reference.detach().sort().values[ib]
-    return ((qa - qb) ** 2).mean()
+    return ((mapped - goal) ** 2).mean()
 
 
 # --- gradient reversal -------------------------------------------------------------------------
@@ -409,9 +472,16 @@ class Adapter(nn.Module):
             mapped = cached[2]
         else:
             mapped = self._map_intensity(tgt_batch["image"], tgt_batch["mask"])
-        tgt_i = mapped[:, INTENSITY_CHANNEL][tgt_batch["mask"]]
+        mask = tgt_batch["mask"]
+        tgt_i = mapped[:, INTENSITY_CHANNEL][mask]
+        raw_i = tgt_batch["image"][:, INTENSITY_CHANNEL][mask]
         src_i = src_batch["image"][:, INTENSITY_CHANNEL][src_batch["mask"]]
-        return _quantile_loss(tgt_i.float(), src_i.float())
+        if src_i.numel() == 0:
+            return tgt_i.sum() * 0.0
+        goal = histogram_matched(raw_i.float(), src_i.float())
+        if self.training:  # the affine part follows the data, as batch norm does
+            self.imn.fit_affine(raw_i, goal)
+        return _intensity_loss(tgt_i.float(), goal)
 
     def _target_labels(self, tgt_out, mask):
         # The network's own panoptic predictions (no gradient); semantic-only needs classes only.

@@ -29,6 +29,7 @@ METHODS = ("source-only", "adaptlps", "gca", "udabp", "oracle")
 ADAPT_METHODS = ("adaptlps", "gca", "udabp")
 SOURCES = ("auto", "virtual", "source")
 OPTIMIZERS = ("sgd", "adam")
+TARGET_BN = ("batch", "mixed")
 SPLITS = ("source_val", "target_val")
 METRICS = ("PQ", "SQ", "RQ", "mIoU", "PQ_dagger", "PQ_th", "PQ_st")
 # Keys that may differ between a checkpoint and the config resuming it: they change where and how
@@ -104,6 +105,11 @@ class TrainConfig:
     ias_curriculum: bool = True  # linear schedule from random to instance-aware sampling
     imn_weight: float = 1.0  # 1-D OT loss of mapped target vs source intensities (0: paper's)
     imn_width: int = 16
+    imn_lr_scale: float = 10.0  # IMN's learning rate = this x the run's (it starts at identity)
+    # How target batches pass the batch norms in training: "batch" normalises them with their own
+    # statistics and leaves the running (source) statistics alone; "mixed" lets them move the
+    # running statistics too, which mixes the domains in what evaluation uses.
+    target_bn: str = "batch"
     gca_weight: float = 1.0
     gca_samples: int = 2048  # feature samples per domain for the correlation matrices
     gca_floor: float = 1e-4  # eigenvalue floor of the log-Euclidean distance
@@ -166,6 +172,9 @@ class TrainConfig:
         _check_choice("method", self.method, METHODS)
         _check_choice("source", self.source, SOURCES)
         _check_choice("optimizer", self.optimizer, OPTIMIZERS)
+        _check_choice("target_bn", self.target_bn, TARGET_BN)
+        if self.imn_lr_scale <= 0:
+            raise ConfigError(f"imn_lr_scale must be positive, got {self.imn_lr_scale}")
         _check_choice("label_space", self.label_space, tuple(LABEL_SPACES))
         if not set(self.ot_scales) <= {4, 8, 16, 32} or not self.ot_scales:
             raise ConfigError(

@@ -165,14 +165,15 @@ def train(
     # 3. Model, adapter, optimiser; then resume.
     model = PanopticNet(cfg.model, space.num_classes).to(device)
     adapter = _build_adapter(cfg, model, device)
-    params = list(model.parameters()) + (list(adapter.parameters()) if adapter is not None else [])
+    groups = _param_groups(cfg, model, adapter)
+    params = [p for g in groups for p in g["params"]]
     if cfg.optimizer == "sgd":
         optimizer = torch.optim.SGD(
-            params, lr=cfg.base_lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay
+            groups, lr=cfg.base_lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay
         )
     else:
         optimizer = torch.optim.Adam(
-            params, lr=cfg.base_lr, betas=(0.9, 0.99), weight_decay=cfg.weight_decay
+            groups, lr=cfg.base_lr, betas=(0.9, 0.99), weight_decay=cfg.weight_decay
         )
     class_weights = torch.as_tensor(stats.class_weights, device=device)
     things = torch.as_tensor(space.thing_mask(), device=device)
@@ -287,7 +288,7 @@ def train(
         batch = _to_device(next(batches), device)
         lr = lr_at(cfg, step, total_steps, steps_per_epoch)
         for group in optimizer.param_groups:
-            group["lr"] = lr
+            group["lr"] = lr * group["lr_scale"]
         source, target = batch["source"], batch.get("target")
         with autocast:
             source_out = model(source["image"])
@@ -302,7 +303,8 @@ def train(
                 cfg.semantic_only,
             )
             if adapter is not None:
-                target_out = model(adapter.prepare_target(target["image"]))
+                with _running_stats_kept(model, cfg.target_bn == "batch"):
+                    target_out = model(adapter.prepare_target(target["image"]))
                 adapt_loss, adapt_logs = adapter.loss(
                     source_out, target_out, source, target, progress=step / total_steps
                 )
@@ -543,6 +545,46 @@ def _broadcast_flag(flag: bool, world: int) -> bool:
     t = torch.tensor([int(flag)])
     torch.distributed.broadcast(t, 0)
     return bool(t.item())
+
+
+def _param_groups(cfg: TrainConfig, model: torch.nn.Module, adapter) -> list[dict]:
+    # IMN starts as the identity and must learn a large shift (nuScenes' intensities are about a
+    # quarter of KITTI's), so it gets its own learning rate; everything else the run's.
+    imn = getattr(adapter, "imn", None) if adapter is not None else None
+    imn_params = list(imn.parameters()) if imn is not None else []
+    own = {id(p) for p in imn_params}
+    rest = list(model.parameters())
+    if adapter is not None:
+        rest += [p for p in adapter.parameters() if id(p) not in own]
+    groups = [{"params": rest, "lr_scale": 1.0}]
+    if imn_params:
+        groups.append({"params": imn_params, "lr_scale": cfg.imn_lr_scale})
+    return groups
+
+
+@contextlib.contextmanager
+def _running_stats_kept(model: torch.nn.Module, keep: bool):
+    """Batch norms normalise with the batch's statistics but keep their running ones (``keep``).
+
+    Target batches in training: their own statistics normalise them (as PDC-Lite's recalibrated
+    first layer and the aligned later ones will at evaluation), while the running statistics
+    stay the source's, so source validation sees the network it was trained as.
+    """
+    if not keep:
+        yield
+        return
+    layers = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    # momentum 0 leaves the running statistics as they are (restoring them afterwards would
+    # change tensors autograd saved); only the batch counter needs putting back.
+    saved = [(m.momentum, m.num_batches_tracked.clone()) for m in layers]
+    for m in layers:
+        m.momentum = 0.0
+    try:
+        yield
+    finally:
+        for m, (momentum, count) in zip(layers, saved, strict=True):
+            m.momentum = momentum
+            m.num_batches_tracked.copy_(count)
 
 
 def _build_adapter(cfg: TrainConfig, model: torch.nn.Module, device: torch.device):

@@ -1,3 +1,4 @@
+import copy
 import dataclasses
 import math
 
@@ -9,10 +10,12 @@ from adaptlps.shared.labels import CHALLENGE16
 from adaptlps.train.adapt import (
     INTENSITY_CHANNEL,
     Adapter,
+    IntensityMappingNet,
     build_adapter,
     dann_lambda,
     entropy_loss,
     grad_reverse,
+    histogram_matched,
     log_euclidean_coral,
     sym_logm,
 )
@@ -121,9 +124,57 @@ def test_target_labels_are_never_read():
     values = []
     for t in (tgt, garbage, bare):
         torch.manual_seed(5)
-        loss, _ = run_step(model, adapter, tgt=t)
+        loss, _ = run_step(model, copy.deepcopy(adapter), tgt=t)  # IMN's fit is state
         values.append(float(loss.detach()))
     assert values[0] == values[1] == values[2]
+
+
+def test_histogram_matching_is_the_monotone_map_and_keeps_ties():
+    g = torch.Generator().manual_seed(0)
+    original = torch.randint(0, 20, (5000,), generator=g).float()  # quantised, many ties
+    reference = torch.randn(8000, generator=g) * 2 + 5
+    mapped = histogram_matched(original, reference)
+    order = original.argsort()
+    assert torch.all(mapped[order].diff() >= 0)  # keeps the order
+    for v in (0.0, 7.0, 19.0):
+        assert mapped[original == v].unique().numel() == 1  # equal inputs, equal outputs
+    # the distribution is the reference's: quantiles of a tie-free input match
+    smooth = histogram_matched(torch.rand(4000, generator=g), reference)
+    q = torch.tensor([0.1, 0.5, 0.9])
+    assert torch.allclose(smooth.quantile(q), reference.quantile(q), atol=0.1)
+    # an affine input is mapped back exactly (up to the sampling of the reference)
+    back = histogram_matched(reference * 0.25 - 3, reference)
+    assert torch.allclose(back, reference, atol=1e-5)
+
+
+def test_imn_affine_fit_takes_the_first_fit_whole_then_averages():
+    imn = IntensityMappingNet(4)
+    raw = torch.linspace(-3.5, -2.5, 200)
+    imn.fit_affine(raw, 2 * raw + 6.5)
+    assert float(imn.gain) == pytest.approx(2.0, abs=1e-4)
+    assert float(imn.shift) == pytest.approx(6.5, abs=1e-3)
+    out = raw[None, None, None] + imn(raw[None, None, None])  # the conv part starts at zero
+    assert torch.allclose(out.flatten(), 2 * raw + 6.5, atol=1e-3)
+    imn.fit_affine(raw, raw, momentum=0.1)  # the identity, seen once more
+    assert float(imn.gain) == pytest.approx(0.9 * 2 + 0.1, abs=1e-4)
+    assert int(imn.fits) == 2
+
+
+def test_imn_loss_pulls_target_intensity_onto_the_source_distribution():
+    _, model, adapter = setup("adaptlps", ms_fsot=False)
+    src, tgt = batch(0), batch(1, intensity_scale=0.25)
+    tgt["image"][:, INTENSITY_CHANNEL] -= 3 * tgt["mask"]
+    before = tgt["image"][:, INTENSITY_CHANNEL][tgt["mask"]]
+    src_out = model(src["image"])
+    tgt_out = model(adapter.prepare_target(tgt["image"]))
+    loss, logs = adapter.loss(src_out, tgt_out, src, tgt, 0.5)
+    assert logs["imn"] > 5  # 3 standard deviations off
+    with torch.no_grad():
+        mapped = adapter.prepare_target(tgt["image"])[:, INTENSITY_CHANNEL][tgt["mask"]]
+    src_i = src["image"][:, INTENSITY_CHANNEL][src["mask"]]
+    gap_after, gap_before = (abs(float(x.mean() - src_i.mean())) for x in (mapped, before))
+    assert gap_after < 0.05 < gap_before
+    assert float(mapped.std()) == pytest.approx(float(src_i.std()), rel=0.05)
 
 
 def test_imn_starts_as_identity_and_touches_only_valid_intensity():

@@ -11,7 +11,13 @@ from adaptlps.shared.labels import CHALLENGE16
 from adaptlps.train.checkpoint import config_of, load_checkpoint, restore_module
 from adaptlps.train.config import ModelConfig, TrainConfig
 from adaptlps.train.data import ShardSet, collate, compute_stats, select_stores
-from adaptlps.train.loop import evaluate_checkpoint, lr_at, train
+from adaptlps.train.loop import (
+    _param_groups,
+    _running_stats_kept,
+    evaluate_checkpoint,
+    lr_at,
+    train,
+)
 from adaptlps.train.losses import panoptic_loss
 from adaptlps.train.metrics import PanopticEvaluator
 from adaptlps.train.model import PanopticNet
@@ -282,3 +288,42 @@ def test_init_from_starts_a_fresh_run_from_a_trained_model(full_run, shards_dir,
     assert after["step"] == 2 and after["data_stats"] == source["data_stats"]
     with pytest.raises(DataError, match="no checkpoint"):
         train(_cfg(tmp_path / "bad", init_from=str(tmp_path / "none.pt")), shards_dir)
+
+
+def test_target_batches_leave_the_running_statistics_alone():
+    torch.manual_seed(0)
+    model = PanopticNet(TINY, CHALLENGE16.num_classes).train()
+    model(torch.randn(2, 5, 16, 64))
+    stats = lambda: {k: v.clone() for k, v in model.state_dict().items() if "running" in k}  # noqa: E731
+    counts = lambda: [m.num_batches_tracked.item() for m in model.bn_layers()]  # noqa: E731
+    before, n_before = stats(), counts()
+    target = torch.randn(2, 5, 16, 64) * 3 + 1
+    with _running_stats_kept(model, True):
+        out = model(target)
+    out["semantic_logits"].sum().backward()  # the graph is intact
+    assert _same(stats(), before) and counts() == n_before
+    assert all(m.momentum == 0.1 for m in model.bn_layers())
+    with torch.no_grad():  # the target batch was normalised with its own statistics
+        again = model(target)["semantic_logits"]
+    assert torch.allclose(again, out["semantic_logits"], atol=1e-5)
+    with _running_stats_kept(model, False):
+        model(target)
+    assert not _same(stats(), before)
+
+
+def test_imn_gets_its_own_learning_rate():
+    from adaptlps.train.adapt import build_adapter
+
+    cfg = TrainConfig(method="adaptlps", model=TINY, imn_lr_scale=7.0)
+    model = PanopticNet(TINY, CHALLENGE16.num_classes)
+    adapter = build_adapter(cfg, model)
+    groups = _param_groups(cfg, model, adapter)
+    assert [g["lr_scale"] for g in groups] == [1.0, 7.0]
+    assert {id(p) for p in groups[1]["params"]} == {id(p) for p in adapter.imn.parameters()}
+    every = [id(p) for g in groups for p in g["params"]]
+    assert (
+        len(every)
+        == len(set(every))
+        == len(list(model.parameters())) + len(list(adapter.parameters()))
+    )
+    assert len(_param_groups(TrainConfig(model=TINY), model, None)) == 1
