@@ -89,20 +89,33 @@ def train_main(shards_dir, method, config_file, overrides, resume, stop_at_step)
     help="auto: as the run did.",
 )
 @click.option("--workers", type=int, default=None, help="Loader processes.")
-def eval_main(checkpoint, shards_dir, json_out, split, calibration, workers):
+@click.option(
+    "--dataset", default=None, help="Evaluate on this dataset's stores (default: the run's)."
+)
+@click.option(
+    "--role",
+    default="target",
+    show_default=True,
+    type=click.Choice(["target", "source"]),
+    help="Which stores: the dataset's scans as target, or as source (in-domain tests).",
+)
+def eval_main(checkpoint, shards_dir, json_out, split, calibration, workers, dataset, role):
     """Evaluate CHECKPOINT on the target stores in SHARDS_DIR; print the PQ table."""
     from adaptlps.train.loop import evaluate_checkpoint
 
     try:
-        result = evaluate_checkpoint(checkpoint, shards_dir, split, calibration, workers)
+        result = evaluate_checkpoint(
+            checkpoint, shards_dir, split, calibration, workers, dataset=dataset, role=role
+        )
         space = label_space(result["label_space"])
     except AdaptLPSError as err:
         _fail(err)
     click.echo(format_table(result["metrics"], space.things))
     click.echo(
-        f"target/{split}, calibration {result['calibration']}, {result['metrics']['scans']} scans"
+        f"{result['dataset']} {role}/{split}, calibration {result['calibration']}, "
+        f"{result['metrics']['scans']} scans"
     )
-    json_out = json_out or Path(checkpoint).with_name(f"eval-target-{split}.json")
+    json_out = json_out or Path(checkpoint).with_name(f"eval-{role}-{split}.json")
     json_out.parent.mkdir(parents=True, exist_ok=True)
     json_out.write_text(json.dumps(_clean(result), indent=2))
     click.echo(f"wrote {json_out}")

@@ -119,6 +119,11 @@ class TrainConfig:
     udabp_hidden: int = 64  # width of the domain classifier
     semantic_only: bool = False  # train and evaluate the semantic head only (sem13 comparison)
     # --- data ---
+    # Which datasets' stores to use when the shards folder holds several ("" = the only one):
+    # virtual stores by their source_dataset/target_dataset attrs, source and target stores by
+    # their dataset attr.
+    source_dataset: str = ""
+    target_dataset: str = ""
     pose_corrected: bool = True  # use the stores whose attrs say pose_corrected == this
     label_space: str = "challenge16"
     batch_size: int = 4

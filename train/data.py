@@ -95,7 +95,8 @@ def select_stores(cfg: TrainConfig, shards_dir: str | Path) -> Stores:
     usable, skipped = _usable(cfg, shards_dir)
 
     def pick(role: str, split: str) -> tuple[ShardInfo, ...]:
-        return tuple(s for s in usable if s.role == role and s.split == split)
+        picked = tuple(s for s in usable if s.role == role and s.split == split)
+        return _one_dataset(picked, shards_dir)
 
     if cfg.method == "oracle":
         train_role = "target"
@@ -107,6 +108,14 @@ def select_stores(cfg: TrainConfig, shards_dir: str | Path) -> Stores:
     if not train:
         have = sorted({f"{s.role}/{s.split}" for s in usable})
         hint = f"; not shard stores: {skipped}" if skipped else ""
+        hint += "".join(
+            f"; of {k}={v!r}"
+            for k, v in (
+                ("source_dataset", cfg.source_dataset),
+                ("target_dataset", cfg.target_dataset),
+            )
+            if v
+        )
         raise DataError(shards_dir, f"no {train_role}/train shard store (found {have}){hint}")
     source_role = train_role
     if train_role == "target":
@@ -134,7 +143,9 @@ def find_stores(
     """
     shards_dir = Path(shards_dir)
     usable, skipped = _usable(cfg, shards_dir)
-    picked = tuple(s for s in usable if s.role == role and s.split == split)
+    picked = _one_dataset(
+        tuple(s for s in usable if s.role == role and s.split == split), shards_dir
+    )
     if not picked:
         have = sorted({f"{s.role}/{s.split}" for s in usable})
         hint = f"; not shard stores: {skipped}" if skipped else ""
@@ -155,7 +166,57 @@ def _usable(cfg: TrainConfig, shards_dir: Path) -> tuple[list[ShardInfo], list[s
             f"{shards_dir}: every shard store has pose_corrected={not cfg.pose_corrected}; "
             f"set pose_corrected={str(not cfg.pose_corrected).lower()}"
         )
-    return usable, skipped
+    return _of_datasets(usable, cfg, shards_dir), skipped
+
+
+def _store_datasets(s: ShardInfo) -> tuple[str, str]:
+    # (source side, target side) of a store: a virtual store is both, a real one is one dataset.
+    a = s.attrs
+    if s.role == "virtual":
+        return a.get("source_dataset", ""), a.get("target_dataset", "")
+    name = a.get("dataset", "")
+    return (name, "") if s.role == "source" else ("", name)
+
+
+def _of_datasets(stores: list[ShardInfo], cfg: TrainConfig, shards_dir: Path) -> list[ShardInfo]:
+    """The stores of the run's datasets.
+
+    Source stores must match ``source_dataset``, target stores ``target_dataset`` and virtual
+    stores both (an empty name matches any); ``_one_dataset`` then refuses a picked role whose
+    stores still come from several datasets.
+    """
+    kept = []
+    for s in stores:
+        src, tgt = _store_datasets(s)
+        if cfg.source_dataset and s.role in ("virtual", "source") and src != cfg.source_dataset:
+            continue
+        if cfg.target_dataset and s.role in ("virtual", "target") and tgt != cfg.target_dataset:
+            continue
+        kept.append(s)
+    if not kept:
+        want = [
+            f"{k}={v!r}"
+            for k, v in (
+                ("source_dataset", cfg.source_dataset),
+                ("target_dataset", cfg.target_dataset),
+            )
+            if v
+        ]
+        have = sorted({f"{s.role}:{'-to-'.join(filter(None, _store_datasets(s)))}" for s in stores})
+        raise DataError(shards_dir, f"no shard store of {', '.join(want)} (found {have})")
+    return kept
+
+
+def _one_dataset(picked: tuple[ShardInfo, ...], shards_dir: Path) -> tuple[ShardInfo, ...]:
+    names = sorted({"-to-".join(filter(None, _store_datasets(s))) for s in picked})
+    if len(names) > 1:
+        role = picked[0].role
+        key = {"virtual": "source_dataset and target_dataset", "source": "source_dataset"}
+        raise ConfigError(
+            f"{shards_dir}: {role} stores of several datasets ({', '.join(names)}); "
+            f"choose with {key.get(role, 'target_dataset')}"
+        )
+    return picked
 
 
 def _check_space(stores: Sequence[ShardInfo], cfg: TrainConfig, shards_dir: Path) -> None:

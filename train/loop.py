@@ -424,15 +424,19 @@ def evaluate_checkpoint(
     split: str = "val",
     calibration: str = "auto",
     workers: int | None = None,
+    dataset: str | None = None,
+    role: str = "target",
 ) -> dict:
-    """Evaluate a checkpoint on the target stores of one split.
+    """Evaluate a checkpoint on the target (or source) stores of one split.
 
     Args:
         path: a checkpoint written by ``train``.
-        shards_dir: folder of shard stores (target/<split>, and target/train for calibration).
+        shards_dir: folder of shard stores (<role>/<split>, and <role>/train for calibration).
         calibration: ``auto`` (as the run evaluated), ``none``, ``pdc-lite`` (the first batch
             norm) or ``pdc`` (every batch norm, progressively).
         workers: loader processes (default: the checkpoint's).
+        dataset: evaluate on this dataset's stores instead of the run's (cross-domain tests).
+        role: ``target`` (the real scans projected with their own sensor) or ``source``.
 
     Returns:
         ``{"checkpoint", "split", "calibration", "label_space",
@@ -442,8 +446,12 @@ def evaluate_checkpoint(
     cfg = config_of(state, path)
     if workers is not None:
         cfg = _replace(cfg, workers=workers)
+    if role not in ("target", "source"):
+        raise ConfigError(f"role must be target or source, got {role!r}")
+    if dataset:
+        cfg = _replace(cfg, **{f"{role}_dataset": dataset})
     device = _device(cfg)
-    stores = find_stores(cfg, shards_dir, "target", split)
+    stores = find_stores(cfg, shards_dir, role, split)
     space = label_space(cfg.label_space)
     if state["num_classes"] != space.num_classes:
         raise ConfigError(
@@ -463,7 +471,7 @@ def evaluate_checkpoint(
     if calibration not in ("none", "pdc-lite", "pdc"):
         raise ConfigError(f"calibration must be auto, none, pdc-lite or pdc, got {calibration!r}")
     if calibration != "none":
-        cal = ShardSet(find_stores(cfg, shards_dir, "target", "train"), stats, space)
+        cal = ShardSet(find_stores(cfg, shards_dir, role, "train"), stats, space)
         model = _calibrated(
             model, adapter, cal, cfg, device, mode="first" if calibration == "pdc-lite" else "all"
         )
@@ -472,6 +480,8 @@ def evaluate_checkpoint(
     return {
         "checkpoint": str(path),
         "split": split,
+        "role": role,
+        "dataset": stores[0].attrs.get("dataset", ""),
         "calibration": calibration,
         "label_space": space.name,
         "metrics": metrics,

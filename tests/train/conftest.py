@@ -95,6 +95,7 @@ def _write_store(
     attrs: bool = True,
     pose_corrected: bool = True,
     intensity: tuple[float, float] | None = None,
+    datasets: tuple[str, str] = ("synth-src", "synth-tgt"),
 ) -> Path:
     """Write a synthetic shard store (role target: intensities rescaled, per-point arrays)."""
     rng = np.random.default_rng(seed)
@@ -105,9 +106,9 @@ def _write_store(
             role=role,
             split=split,
             sensor={"name": f"test{H}", "height": H, "width": W},
-            dataset="synthetic",
-            source_dataset="synth-src",
-            target_dataset="synth-tgt",
+            dataset={"source": datasets[0], "target": datasets[1]}.get(role, "synthetic"),
+            source_dataset=datasets[0],
+            target_dataset=datasets[1],
             label_space=label_space,
             pose_corrected=pose_corrected,
             sequences=["seq0"],

@@ -56,6 +56,25 @@ def test_empty_store_and_empty_folder(tmp_path, write_store):
         select_stores(TrainConfig(), tmp_path)
 
 
+def test_stores_of_several_datasets_are_chosen_by_name(tmp_path, write_store):
+    for src, tgt in (("kitti", "nuscenes"), ("kitti", "pandaset")):
+        pair = (src, tgt)
+        write_store(
+            tmp_path / f"{src}-to-{tgt}" / "v.zarr", "virtual", "train", 2, 1, datasets=pair
+        )
+        write_store(tmp_path / f"{src}-to-{tgt}" / "vv.zarr", "virtual", "val", 1, 2, datasets=pair)
+        write_store(tmp_path / tgt / "t.zarr", "target", "train", 2, seed=3, datasets=pair)
+        write_store(tmp_path / tgt / "tv.zarr", "target", "val", 1, seed=4, datasets=pair)
+    with pytest.raises(ConfigError, match="kitti-to-nuscenes, kitti-to-pandaset.*target_dataset"):
+        select_stores(TrainConfig(method="adaptlps"), tmp_path)
+    s = select_stores(TrainConfig(method="adaptlps", target_dataset="pandaset"), tmp_path)
+    assert {i.path.parent.name for i in s.all()} == {"kitti-to-pandaset", "pandaset"}
+    oracle = select_stores(TrainConfig(method="oracle", target_dataset="nuscenes"), tmp_path)
+    assert oracle.train[0].path.parent.name == "nuscenes"
+    with pytest.raises(DataError, match="no source/train shard store .*of source_dataset='waymo'"):
+        select_stores(TrainConfig(source_dataset="waymo"), tmp_path)
+
+
 def test_pose_correction_must_match(tmp_path, write_store):
     write_store(tmp_path / "v.zarr", "virtual", "train", 2, seed=1, pose_corrected=False)
     with pytest.raises(ConfigError, match="pose_corrected=false"):
