@@ -494,7 +494,8 @@ def _check_stages(stages: StageConfigs, where: str) -> None:
         raise ConfigError(f"[{where}map] min_range_m must be below max_range_m")
 
 
-_TOP_KEYS = {"default_pair", "run", "datasets", "sensors", "pairs", *_STAGE_CLASSES}
+# [benchmark] belongs to adaptlps.bench (make benchmark), which checks it itself.
+_TOP_KEYS = {"default_pair", "run", "datasets", "sensors", "pairs", "benchmark", *_STAGE_CLASSES}
 _DATASET_KEYS = {"format", "root", "sensor", "split", "options", "ground_truth", "label_space"}
 _PAIR_KEYS = {"source", "target", *_STAGE_CLASSES}
 

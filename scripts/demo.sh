@@ -24,7 +24,8 @@ stamp "2/5 virtual scans and shards: kitti (hdl64) rendered as nuscenes (hdl32)"
 
 # Fresh runs every time (the shards above are cached; training is not).
 rm -rf "$RUNS"
-common=(--set "steps_per_epoch=$EPOCH" --set progress=false --set workers=1)
+common=(--set "steps_per_epoch=$EPOCH" --set progress=false --set workers=1
+        --set source_dataset=kitti --set target_dataset=nuscenes)
 
 stamp "3/5 adaptlps-train --method source-only ($STEPS steps on the virtual scans)"
 "$BIN/adaptlps-train" shards --method source-only "${common[@]}" \

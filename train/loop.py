@@ -198,7 +198,7 @@ def train(
         total=total_steps, initial=start_step, disable=not (cfg.progress and rank == 0), unit="step"
     )
     running: dict[str, float] = {}
-    t_epoch = time.perf_counter()
+    t_epoch, step_seconds = time.perf_counter(), 0.0
     # A resumed run that had already stopped early stays stopped.
     stopped_early = bool(cfg.patience) and early["bad"] >= cfg.patience
 
@@ -255,6 +255,7 @@ def train(
                         "step": step,
                         "lr": lr_at(cfg, step - 1, total_steps, steps_per_epoch),
                         "time_s": round(time.perf_counter() - t_epoch, 3),
+                        "train_s": round(step_seconds, 3),  # the steps alone, no evaluation
                         "train": {
                             k: v / max(running.get("_n", 1), 1)
                             for k, v in running.items()
@@ -271,7 +272,7 @@ def train(
                         checkpoint(best_path)
                 checkpoint(last_path)
             stop = _broadcast_flag(stop, world)
-            running, t_epoch = {}, time.perf_counter()
+            running, t_epoch, step_seconds = {}, time.perf_counter(), 0.0
             model.train()
             if stop:
                 stopped_early = True
@@ -285,6 +286,7 @@ def train(
             break
 
         # One step: source batch (task loss), target batch (adaptation loss), update.
+        t_step = time.perf_counter()
         batch = _to_device(next(batches), device)
         lr = lr_at(cfg, step, total_steps, steps_per_epoch)
         for group in optimizer.param_groups:
@@ -320,6 +322,7 @@ def train(
         for k, v in logs.items():
             running[k] = running.get(k, 0.0) + float(v)
         running["_n"] = running.get("_n", 0) + 1
+        step_seconds += time.perf_counter() - t_step
         step += 1
         bar.update(1)
 

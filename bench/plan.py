@@ -1,0 +1,372 @@
+"""The benchmark's plan: which runs and evaluations make the paper's tables, from pipelines.toml.
+
+A pure function of the configuration (``make_plan``): no file is read but pipelines.toml, nothing
+is run. The runner executes the plan in order; the tables read what the evaluations wrote.
+
+The runs (paper section IV; ``P`` a pair ``S -> T``, ``k`` a seed):
+
+* ``P/source-only/s{k}``: the task loss on P's virtual scans (pose corrected), no adaptation.
+* ``P/{gca,udabp,adaptlps}/s{k}``: each fine-tunes ``P/source-only/s{k}`` for ``adapt_steps``
+  (with the ``[benchmark.adapt]`` settings on top of ``[benchmark.train]``).
+  GCA and UDABP run as published (no IMN, no PDC-Lite); AdaptLPS with every component.
+* ``T/oracle``: trained on T's labelled training scans, the upper bound (first seed).
+* ``S/raw-source``: trained on S's own scans at S's resolution (Table I, rows S -> *).
+* the ablation on the main pair (Table IV), every seed: M1 = source-only on stores without pose
+  correction, M2 = source-only, M3 = + IMN, M4 = M3 evaluated with PDC-Lite, M5 = + MS-FSOT with
+  random sampling, M6 = + IAS (= AdaptLPS).
+* the semantic-only variant (Table III) on ``semantic_pair`` (13-class datasets), one seed:
+  source-only, GCA, UDABP and AdaptLPS with class-based sampling.
+
+Every run is evaluated on T's validation scans (and Table I's cross-domain and in-domain tests);
+``Eval.calibration`` says whether PDC-Lite recalibrates first.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from adaptlps.shared.errors import ConfigError
+
+__all__ = ["BenchmarkConfig", "Eval", "Pair", "Plan", "Run", "load_benchmark", "make_plan"]
+
+BASELINES = ("gca", "udabp")
+ADAPTING = ("gca", "udabp", "adaptlps")
+
+
+@dataclass(frozen=True)
+class Pair:
+    """A source -> target pair of pipelines.toml."""
+
+    name: str
+    source: str
+    target: str
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    """The [benchmark] table (with [benchmark.quick] applied for the quick variant)."""
+
+    pairs: tuple[Pair, ...]
+    main_pair: Pair
+    semantic_pair: Pair | None
+    seeds: tuple[int, ...] = (0, 1, 2)
+    source_steps: int = 360
+    adapt_steps: int = 120
+    steps_per_epoch: int = 40
+    ablation: bool = True
+    runs_dir: Path = Path("runs/benchmark")
+    report: Path = Path("reports/benchmark.md")
+    train: dict = field(default_factory=dict)
+    adapt: dict = field(default_factory=dict)
+    quick: bool = False
+    config_path: Path = Path("pipelines.toml")
+
+
+_SCALARS = {
+    "seeds",
+    "source_steps",
+    "adapt_steps",
+    "steps_per_epoch",
+    "ablation",
+    "runs_dir",
+    "report",
+}
+_KEYS = _SCALARS | {"pairs", "main_pair", "semantic_pair", "train", "adapt", "quick"}
+
+
+def load_benchmark(config_path: str | Path = "pipelines.toml", quick: bool = False):
+    """The benchmark configuration of a pipelines.toml.
+
+    Relative paths (runs_dir, report) are relative to the file's folder.
+
+    Raises:
+        ConfigError: no [benchmark] table, unknown keys, unknown pairs, bad values.
+    """
+    path = Path(config_path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML ({err})") from None
+    table = dict(data.get("benchmark") or {})
+    if not table:
+        raise ConfigError(f"{path}: no [benchmark] table")
+    quick_table = dict(table.pop("quick", {}) or {})
+    if quick:
+        table.update(quick_table)
+    unknown = sorted(set(table) - _KEYS) + sorted(f"quick.{k}" for k in set(quick_table) - _KEYS)
+    if unknown:
+        raise ConfigError(f"{path}: [benchmark] unknown key(s) {unknown}; known: {sorted(_KEYS)}")
+    pairs_table = data.get("pairs", {})
+
+    def pair(name: str, key: str) -> Pair:
+        if name not in pairs_table:
+            raise ConfigError(
+                f"{path}: [benchmark] {key} = {name!r} is not a [pairs] entry; "
+                f"known: {sorted(pairs_table)}"
+            )
+        entry = pairs_table[name]
+        return Pair(name, entry["source"], entry["target"])
+
+    pairs = tuple(pair(n, "pairs") for n in table.get("pairs", []))
+    if not pairs:
+        raise ConfigError(f"{path}: [benchmark] pairs is empty")
+    main = pair(table.get("main_pair", pairs[0].name), "main_pair")
+    if main not in pairs:
+        pairs = (main, *pairs)
+    semantic = table.get("semantic_pair", "")
+    cfg = BenchmarkConfig(
+        pairs=pairs,
+        main_pair=main,
+        semantic_pair=pair(semantic, "semantic_pair") if semantic else None,
+        train=dict(table.get("train", {})),
+        adapt=dict(table.get("adapt", {})),
+        quick=quick,
+        config_path=path,
+        **{k: table[k] for k in _SCALARS if k in table},
+    )
+    base = path.resolve().parent
+    cfg = replace(
+        cfg,
+        seeds=tuple(int(s) for s in cfg.seeds),
+        runs_dir=base / Path(cfg.runs_dir),
+        report=base / Path(cfg.report),
+    )
+    for name in ("source_steps", "adapt_steps", "steps_per_epoch"):
+        if int(getattr(cfg, name)) < 1:
+            raise ConfigError(f"{path}: [benchmark] {name} must be at least 1")
+    if not cfg.seeds:
+        raise ConfigError(f"{path}: [benchmark] seeds is empty")
+    return cfg
+
+
+@dataclass(frozen=True)
+class Eval:
+    """One evaluation of a run's best checkpoint: its JSON is ``<run>/eval-<name>.json``."""
+
+    name: str
+    dataset: str
+    role: str = "target"
+    calibration: str = "none"
+
+
+@dataclass(frozen=True)
+class Run:
+    """One training run.
+
+    Attributes:
+        name: its folder under runs_dir, e.g. ``kitti-to-nuscenes/adaptlps/s0``.
+        method: the trainer's --method.
+        settings: TrainConfig settings (key -> value), the benchmark's [benchmark.train] included.
+        init_from: the run whose best checkpoint it fine-tunes, or "".
+        evals: its evaluations.
+        tags: what the tables know it as, e.g. ("table2", pair name, method label, seed).
+    """
+
+    name: str
+    method: str
+    settings: dict
+    init_from: str = ""
+    evals: tuple[Eval, ...] = ()
+    tags: tuple = ()
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The runs in the order they must run (every init_from before its user)."""
+
+    config: BenchmarkConfig
+    runs: tuple[Run, ...]
+
+    def run(self, name: str) -> Run:
+        """The run of a name."""
+        for r in self.runs:
+            if r.name == name:
+                return r
+        raise KeyError(name)
+
+    def tagged(self, *prefix) -> list[Run]:
+        """The runs whose tags start with ``prefix``."""
+        return [r for r in self.runs if r.tags[: len(prefix)] == prefix]
+
+    def preprocessing(self) -> list[tuple[Pair, bool]]:
+        """(pair, also without pose correction) for every pair the runs need."""
+        out = [(p, self.config.ablation and p == self.config.main_pair) for p in self.config.pairs]
+        if self.config.semantic_pair is not None:
+            out.append((self.config.semantic_pair, False))
+        return out
+
+
+def make_plan(cfg: BenchmarkConfig) -> Plan:
+    """Every run and evaluation of the benchmark (see the module docstring)."""
+    runs: list[Run] = []
+    first = cfg.seeds[0]
+
+    def settings(pair: Pair, seed: int, steps: int, **extra) -> dict:
+        return {
+            **cfg.train,
+            "seed": seed,
+            "steps": steps,
+            "steps_per_epoch": cfg.steps_per_epoch,
+            "source_dataset": pair.source,
+            "target_dataset": pair.target,
+            "progress": False,
+            **extra,
+        }
+
+    def adapt_settings(method: str, semantic: bool = False) -> dict:
+        extra = dict(cfg.adapt)
+        if method in BASELINES:
+            extra.update(imn=False, pdc_lite=False)
+        if semantic:
+            extra.update(semantic_only=True, label_space="sem13")
+        return extra
+
+    # Table II (and Table I's cross-domain rows of the pairs): per pair and seed.
+    for pair in cfg.pairs:
+        seeds = cfg.seeds if pair == cfg.main_pair else (first,)
+        for seed in seeds:
+            so = f"{pair.name}/source-only/s{seed}"
+            runs.append(
+                Run(
+                    so,
+                    "source-only",
+                    settings(pair, seed, cfg.source_steps),
+                    evals=(
+                        Eval("target", pair.target),
+                        Eval("target-pdc-lite", pair.target, calibration="pdc-lite"),
+                    ),
+                    tags=("table2", pair.name, "source-only", seed),
+                )
+            )
+            for method in ADAPTING:
+                runs.append(
+                    Run(
+                        f"{pair.name}/{method}/s{seed}",
+                        method,
+                        settings(pair, seed, cfg.adapt_steps, **adapt_settings(method)),
+                        init_from=so,
+                        evals=(
+                            Eval("target", pair.target, calibration="auto"),
+                            *(
+                                (Eval("target-no-calibration", pair.target),)
+                                if method == "adaptlps"
+                                else ()
+                            ),
+                        ),
+                        tags=("table2", pair.name, method, seed),
+                    )
+                )
+    # Oracles: one per target dataset (first seed), the upper bound of Table II.
+    for target in dict.fromkeys(p.target for p in cfg.pairs):
+        pair = next(p for p in cfg.pairs if p.target == target)
+        runs.append(
+            Run(
+                f"{target}/oracle",
+                "oracle",
+                settings(pair, first, cfg.source_steps),
+                evals=(Eval("target", target),),
+                tags=("oracle", target),
+            )
+        )
+    # Table I: each source dataset trained on its own scans, tested in-domain and on its targets.
+    for source in dict.fromkeys(p.source for p in cfg.pairs):
+        pair = next(p for p in cfg.pairs if p.source == source)
+        runs.append(
+            Run(
+                f"{source}/raw-source",
+                "source-only",
+                settings(pair, first, cfg.source_steps, source="source"),
+                evals=(
+                    Eval(f"on-{source}", source, role="source"),
+                    *(Eval(f"on-{p.target}", p.target) for p in cfg.pairs if p.source == source),
+                ),
+                tags=("table1", source),
+            )
+        )
+    # Table IV: the ablation on the main pair, every seed.
+    if cfg.ablation:
+        pair = cfg.main_pair
+        for seed in cfg.seeds:
+            so = f"{pair.name}/source-only/s{seed}"
+            runs.append(
+                Run(
+                    f"{pair.name}/ablation-M1/s{seed}",
+                    "source-only",
+                    settings(pair, seed, cfg.source_steps, pose_corrected=False),
+                    evals=(Eval("target", pair.target),),
+                    tags=("table4", "M1", seed),
+                )
+            )
+            runs.append(
+                Run(
+                    f"{pair.name}/ablation-M3/s{seed}",
+                    "adaptlps",
+                    settings(
+                        pair, seed, cfg.adapt_steps, **cfg.adapt, ms_fsot=False, pdc_lite=False
+                    ),
+                    init_from=so,
+                    evals=(
+                        Eval("target", pair.target),
+                        Eval("target-pdc-lite", pair.target, calibration="pdc-lite"),
+                    ),
+                    tags=("table4", "M3", seed),
+                )
+            )
+            runs.append(
+                Run(
+                    f"{pair.name}/ablation-M5/s{seed}",
+                    "adaptlps",
+                    settings(pair, seed, cfg.adapt_steps, **cfg.adapt, ias=False),
+                    init_from=so,
+                    evals=(Eval("target", pair.target, calibration="auto"),),
+                    tags=("table4", "M5", seed),
+                )
+            )
+    # Table III: the semantic-only variant in the 13-class space.
+    if cfg.semantic_pair is not None:
+        pair = cfg.semantic_pair
+        so = f"{pair.name}/source-only/s{first}"
+        runs.append(
+            Run(
+                so,
+                "source-only",
+                settings(pair, first, cfg.source_steps, semantic_only=True, label_space="sem13"),
+                evals=(Eval("target", pair.target),),
+                tags=("table3", "source-only"),
+            )
+        )
+        for method in ADAPTING:
+            runs.append(
+                Run(
+                    f"{pair.name}/{method}/s{first}",
+                    method,
+                    settings(pair, first, cfg.adapt_steps, **adapt_settings(method, True)),
+                    init_from=so,
+                    evals=(Eval("target", pair.target, calibration="auto"),),
+                    tags=("table3", method),
+                )
+            )
+    return Plan(cfg, tuple(runs))
+
+
+def train_args(run: Run, runs_dir: Path) -> list[str]:
+    """The ``adaptlps-train`` arguments after the shards folder (method, --set ...)."""
+    args = ["--method", run.method]
+    values = dict(run.settings, out_dir=str(runs_dir / run.name))
+    if run.init_from:
+        values["init_from"] = str(runs_dir / run.init_from / "best.pt")
+    for key, value in values.items():
+        args += ["--set", f"{key}={_toml(value)}"]
+    return args
+
+
+def _toml(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(_toml(v) for v in value) + "]"
+    return str(value)

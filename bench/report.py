@@ -1,0 +1,418 @@
+"""reports/benchmark.md: the tables, measurements and figures of a benchmark run, in one page.
+
+Everything in it is read from what the run wrote under runs_dir (evaluations, metrics logs,
+timings, the extra measurements); nothing is typed in. The page is rebuilt from those files by
+``adaptlps-benchmark report`` at any time, also from a partial run (missing numbers read "n/a").
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import math
+import os
+import platform
+from pathlib import Path
+
+import numpy as np
+
+from adaptlps.bench import figures, tables
+from adaptlps.bench.plan import Plan
+from adaptlps.shared.labels import CHALLENGE16
+
+__all__ = ["write_report"]
+
+
+def _read_json(path: Path):
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _records(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            break  # a run killed while writing its last line
+    return out
+
+
+def _machine() -> str:
+    import torch
+
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return (
+        f"{platform.machine()} {platform.processor() or ''} with {os.cpu_count()} CPU cores, "
+        f"{gpu}; Python {platform.python_version()}, torch {torch.__version__}"
+    ).replace("  ", " ")
+
+
+def _store_sizes(shards_dir: Path, plan: Plan) -> list[str]:
+    from adaptlps.shared.store import find_shards
+
+    lines = []
+    names = {p.source for p in plan.config.pairs} | {p.target for p in plan.config.pairs}
+    for s in sorted(find_shards(shards_dir), key=lambda s: str(s.path)):
+        a = s.attrs
+        owner = a.get("dataset") if s.role != "virtual" else a.get("source_dataset")
+        if owner not in names or not a.get("pose_corrected", True):
+            continue
+        sensor = a.get("sensor", {})
+        lines.append(
+            f"`{s.path.parent.name}/{s.path.name}`: {s.n_scans} scans, "
+            f"{len(sensor.get('elevations_deg', [])) or '?'} x {sensor.get('width', '?')}"
+        )
+    return lines
+
+
+def _step_times(plan: Plan, runs_dir: Path) -> dict[str, float]:
+    # Mean seconds per training step (steps alone, no evaluation) per method, main pair.
+    out = {}
+    for method in ("source-only", "gca", "udabp", "adaptlps"):
+        per_step = []
+        for run in plan.tagged("table2", plan.config.main_pair.name, method):
+            recs = _records(runs_dir / run.name / "metrics.jsonl")
+            seconds = sum(r.get("train_s", math.nan) for r in recs)
+            steps = recs[-1]["step"] if recs else 0  # fine-tuning runs count from 0 too
+            if steps and math.isfinite(seconds):
+                per_step.append(seconds / steps)
+        if per_step:
+            out[method] = float(np.mean(per_step))
+    return out
+
+
+def _virtual_rates(plan: Plan, timings: dict, shards_dir: Path) -> list[str]:
+    from adaptlps.shared.store import find_shards
+
+    lines = []
+    stores = find_shards(shards_dir)
+    for pair, _ in plan.preprocessing():
+        t = timings.get(f"preprocess/{pair.name}")
+        scans = sum(
+            s.n_scans
+            for s in stores
+            if s.role == "virtual"
+            and s.attrs.get("source_dataset") == pair.source
+            and s.attrs.get("target_dataset") == pair.target
+            and s.attrs.get("pose_corrected", True)
+        )
+        if not t:
+            continue
+        if t["computed"].get("raycast", 0) == 0:
+            lines.append(f"| {pair.name} | {scans} | cached | |")
+            continue
+        stage = ", ".join(f"{k} {v:.1f} s" for k, v in t.get("stage_seconds", {}).items())
+        lines.append(
+            f"| {pair.name} | {scans} | {t['seconds']:.1f} s | {scans / t['seconds']:.1f} "
+            f"| {stage} |"
+        )
+    if not lines:
+        return []
+    return [
+        "| pair | virtual scans | wall time | scans/s | stages |",
+        "|---|---:|---:|---:|---|",
+        *lines,
+    ]
+
+
+def _calibration_times(runs_dir: Path, timings: dict) -> list[str]:
+    rows = []
+    base = timings.get("extra/calibration-none", {}).get("seconds")
+    for c in ("none", "pdc-lite", "pdc"):
+        m = _read_json(runs_dir / "extra" / f"calibration-{c}.json")
+        t = timings.get(f"extra/calibration-{c}", {}).get("seconds")
+        if m is None or t is None:
+            continue
+        extra = "" if c == "none" or base is None else f"{t - base:.1f} s"
+        rows.append(f"| {c} | {100 * m['metrics']['PQ']:.1f} | {t:.1f} s | {extra} |")
+    if not rows:
+        return []
+    return [
+        "| calibration | PQ | evaluation wall time | recalibration (difference) |",
+        "|---|---:|---:|---:|",
+        *rows,
+    ]
+
+
+def _verdict(plan: Plan, lookup) -> list[str]:
+    gaps = tables.gap_summary(plan, lookup)
+    wins, losses = [], []
+    for pair, g in gaps.items():
+        ours = g["adaptlps"]
+        best_name, best = max(
+            ((m, g[m]) for m in ("gca", "udabp")), key=lambda x: -1e9 if math.isnan(x[1]) else x[1]
+        )
+        if math.isnan(ours) or math.isnan(best):
+            losses.append(f"{pair} (incomplete: a gap closed is n/a)")
+        elif ours > best:
+            wins.append(
+                f"{pair} ({100 * ours:.0f}% against {best_name.upper()}'s {100 * best:.0f}%)"
+            )
+        else:
+            losses.append(
+                f"{pair} ({100 * ours:.0f}% against {best_name.upper()}'s {100 * best:.0f}%)"
+            )
+    lines = []
+    if wins:
+        lines.append(
+            "AdaptLPS closes more of the gap than GCA and UDABP on: " + "; ".join(wins) + "."
+        )
+    if losses:
+        lines.append("**It does not** on: " + "; ".join(losses) + ".")
+    return lines
+
+
+def _figures(plan: Plan, runs_dir: Path, shards_dir: Path, fig_dir: Path, lookup) -> list[str]:
+    from adaptlps.bench.qualitative import predict_scan, target_scan
+
+    out = []
+    seed = plan.config.seeds[0]
+    # Qualitative panels as the paper's Fig. 3, one per pair: the middle scan of the validation
+    # sequence (a fixed choice, not the most flattering one).
+    for pair in plan.config.pairs:
+        names = {m: f"{pair.name}/{m}/s{seed}" for m in ("source-only", "gca", "udabp", "adaptlps")}
+        if not all((runs_dir / n / "best.pt").exists() for n in names.values()):
+            continue
+        pq = {m: tables._value(lookup(n, "target"), "PQ") for m, n in names.items()}
+        best = max(("gca", "udabp"), key=lambda m: -1.0 if math.isnan(pq[m]) else pq[m])
+        ckpt = runs_dir / names["adaptlps"] / "best.pt"
+        n_scans = target_scan(ckpt, shards_dir, 0)["n_scans"]
+        scan = target_scan(ckpt, shards_dir, n_scans // 2)
+        preds = {
+            "No adaptation": predict_scan(
+                runs_dir / names["source-only"] / "best.pt", shards_dir, n_scans // 2
+            ),
+            f"{best.upper()} (best baseline)": predict_scan(
+                runs_dir / names[best] / "best.pt", shards_dir, n_scans // 2
+            ),
+            "AdaptLPS": predict_scan(ckpt, shards_dir, n_scans // 2),
+        }
+        path = figures.qualitative_panels(
+            fig_dir / f"qualitative-{pair.name}.png",
+            scan["range_m"],
+            scan["mask"],
+            scan["semantic"],
+            preds,
+            baseline=f"{best.upper()} (best baseline)",
+            ours="AdaptLPS",
+            title=f"{pair.source} -> {pair.target}, target validation scan {n_scans // 2}",
+        )
+        out.append(f"![qualitative {pair.name}]({path.parent.name}/{path.name})")
+    main = plan.config.main_pair.name
+    results = {}
+    for m, label in (
+        ("source-only", "No adaptation"),
+        ("gca", "GCA"),
+        ("udabp", "UDABP"),
+        ("adaptlps", "AdaptLPS"),
+    ):
+        metrics = lookup(f"{main}/{m}/s{seed}", "target")
+        if metrics is not None:
+            results[label] = metrics
+    oracle = plan.tagged("oracle", plan.config.main_pair.target)
+    if oracle and lookup(oracle[0].name, "target") is not None:
+        results["Target oracle"] = lookup(oracle[0].name, "target")
+    if results:
+        path = figures.per_class_bars(
+            fig_dir / "per-class-pq.png",
+            results,
+            "PQ",
+            CHALLENGE16,
+            title=f"PQ per class, {main} (seed {seed})",
+        )
+        out.append(f"![PQ per class]({path.parent.name}/{path.name})")
+    runs = {
+        label: runs_dir / f"{main}/{m}/s{seed}" / "metrics.jsonl"
+        for m, label in (
+            ("source-only", "No adaptation"),
+            ("gca", "GCA"),
+            ("udabp", "UDABP"),
+            ("adaptlps", "AdaptLPS"),
+        )
+    }
+    path = figures.training_curves(
+        fig_dir / "training-curves.png",
+        runs,
+        title=f"Training, {main} (seed {seed}); adapting runs start from the source-only model",
+    )
+    out.append(f"![training curves]({path.parent.name}/{path.name})")
+    gaps = tables.gap_summary(plan, lookup)
+    values = {f"{p} {m.upper()}": v for p, g in gaps.items() for m, v in g.items()}
+    if values:
+        path = figures.bar_chart(
+            fig_dir / "gap-closed.png",
+            {k: 100 * v for k, v in values.items()},
+            "gap closed (%)",
+            title="Share of the no-adaptation -> oracle PQ gap closed",
+        )
+        out.append(f"![gap closed]({path.parent.name}/{path.name})")
+    return out
+
+
+def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) -> Path:
+    """Write the report (and its figures beside it) from what the run left under runs_dir.
+
+    Returns:
+        The report's path.
+    """
+    cfg = plan.config
+    runs_dir, shards_dir = cfg.runs_dir, Path(shards_dir)
+    lookup = tables.file_lookup(runs_dir)
+    timings = _read_json(runs_dir / "timings.json") or {}
+    report = cfg.report
+    fig_dir = report.parent / (report.stem + "-figures")
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    total = timings.get("benchmark", {}).get("seconds")
+    if total is None:
+        total = sum(v.get("seconds", 0) for v in timings.values())
+    train = dict(cfg.train)
+    L = [
+        f"# AdaptLPS benchmark on synthetic domain pairs{' (quick)' if cfg.quick else ''}",
+        "",
+        f"Written {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')} by "
+        f"`adaptlps-benchmark run{' --quick' if cfg.quick else ''}` (`make benchmark"
+        f"{'-quick' if cfg.quick else ''}`). Every number below was read from the files this run "
+        f"wrote under `{runs_dir.name}/`.",
+        "",
+        f"- **Machine:** {_machine()}.",
+        f"- **Run time:** {total / 60:.1f} min in all (data, preprocessing, "
+        f"{len(plan.runs)} training runs and their evaluations, measurements).",
+        f"- **Seeds:** {list(cfg.seeds)} on {cfg.main_pair.name}; seed {cfg.seeds[0]} elsewhere.",
+        f"- **Scale:** {cfg.source_steps} steps for models trained from scratch, "
+        f"{cfg.adapt_steps} steps of fine-tuning for the adapting methods (from the source-only "
+        f"model of the same seed), an evaluation every {cfg.steps_per_epoch} steps with model "
+        f"selection on source-validation PQ (no target labels). Training: "
+        + ", ".join(f"{k} = {v}" for k, v in train.items())
+        + "; the default 0.25 M-parameter network.",
+        "- **Data:** the synthetic worlds of `make demo-data` (suburban hdl64 `kitti`, urban hdl32 "
+        "`nuscenes`, urban Pandar64 `pandaset`); labelled target scans are used for evaluation "
+        "and for the oracle only.",
+    ]
+    sizes = _store_sizes(shards_dir, plan)
+    if sizes:
+        L += [
+            "",
+            "<details><summary>Shard stores</summary>",
+            "",
+            *(f"- {s}" for s in sizes),
+            "",
+            "</details>",
+        ]
+    L += ["", "## Verdict", "", *_verdict(plan, lookup)]
+    L += [
+        "",
+        "## Table I: PQ without adaptation, in-domain and cross-domain",
+        "",
+        "Each source trained on its own scans at its own resolution, tested on its own validation "
+        "scans and on each target's.",
+        "",
+        tables.table1(plan, lookup),
+        "",
+        "## Table II: domain adaptation, per pair",
+        "",
+        "Values in %; mean ± std over the seeds where there are several. Gap closed = (method - "
+        "no adaptation) / (oracle - no adaptation) in PQ. GCA and UDABP run as published (no IMN, "
+        "no PDC-Lite); AdaptLPS with all its components, after PDC-Lite as the paper does.",
+    ]
+    for pair in cfg.pairs:
+        L += ["", f"### {pair.source} -> {pair.target}", "", tables.table2(plan, lookup, pair.name)]
+    if cfg.semantic_pair is not None:
+        L += [
+            "",
+            f"## Table III: semantic segmentation, 13 classes ({cfg.semantic_pair.source} -> "
+            f"{cfg.semantic_pair.target})",
+            "",
+            "Semantic-only variants (no instance head); AdaptLPS samples by class. IoU in %.",
+            "",
+            tables.table3(plan, lookup),
+        ]
+    if cfg.ablation:
+        L += [
+            "",
+            f"## Table IV: ablation on {cfg.main_pair.source} -> {cfg.main_pair.target}",
+            "",
+            "PC pose correction, IMN intensity mapping, PDC-Lite first-BN recalibration, MS-FSOT "
+            "multi-scale unbalanced OT (random sampling), IAS instance-aware sampling. M1 trains "
+            "on "
+            "virtual scans rendered without pose correction (and is tested on uncorrected target "
+            "stores).",
+            "",
+            tables.table4(plan, lookup),
+        ]
+    fidelity = _read_json(runs_dir / "extra" / "fidelity.json")
+    if fidelity:
+        from adaptlps.preprocess.fidelity import format_table
+
+        L += [
+            "",
+            "## Pipeline fidelity",
+            "",
+            f"Virtual scans of {cfg.main_pair.name} against the synthetic world's ideal "
+            f"{fidelity['gt_sensor']} scans ({fidelity['virtual']['scans']} scans), and naive "
+            "re-projection of the single source scan:",
+            "",
+            "```",
+            format_table({"virtual": fidelity["virtual"], "naive": fidelity["naive"]}),
+            "```",
+        ]
+    L += ["", "## Timings", ""]
+    rates = _virtual_rates(plan, timings, shards_dir)
+    if rates:
+        L += ["Preprocessing (a cached rerun reads 'cached'):", "", *rates, ""]
+    cal = _calibration_times(runs_dir, timings)
+    if cal:
+        L += [f"PDC against PDC-Lite on {cfg.main_pair.name}'s AdaptLPS model:", "", *cal, ""]
+    steps = _step_times(plan, runs_dir)
+    if steps:
+        so = steps.get("source-only")
+        L += ["Training step (steps alone, evaluation excluded), main pair:", ""]
+        L += ["| method | s/step | x source-only |", "|---|---:|---:|"]
+        for m, v in steps.items():
+            L.append(f"| {m} | {v:.2f} | {v / so:.2f} |" if so else f"| {m} | {v:.2f} | |")
+        L.append("")
+    ot_log = runs_dir / "extra" / "bench_ot.txt"
+    if ot_log.exists():
+        L += [
+            "Our unbalanced Sinkhorn against POT (`benchmarks/bench_ot.py`):",
+            "",
+            "```",
+            ot_log.read_text().strip(),
+            "```",
+            "",
+        ]
+    if with_figures:
+        L += [
+            "## Figures",
+            "",
+            *(f"{f}\n" for f in _figures(plan, runs_dir, shards_dir, fig_dir, lookup)),
+        ]
+    L += ["## Where this differs from the paper, and why", "", *DIFFERENCES]
+    tmp = report.with_suffix(".tmp")
+    tmp.write_text("\n".join(L) + "\n")
+    os.replace(tmp, report)
+    return report
+
+
+DIFFERENCES = [
+    "- **Data.** Synthetic worlds of a few hundred scans replace SemanticKITTI (23k scans), "
+    "nuScenes (34k) and PandaSet (6k). The domain gaps are the simulated ones: sensor geometry "
+    "(beams, field of view, mounting height), intensity calibration and scene style (suburban "
+    "against urban). Absolute PQ values are therefore not comparable with the paper's.",
+    "- **Scale.** A 0.25 M-parameter range-image network trained for a few hundred steps on "
+    "2 CPU cores, where the paper trains EfficientLPS (and BonnetalPS) for 200 epochs at batch "
+    "12 on "
+    "GPUs. Thing classes (small, few instances per scan) suffer most from the short schedule: "
+    "PQ<sup>Th</sup> stays low for every method, so most of any difference is in stuff classes.",
+    "- **Protocol.** Adapting methods fine-tune the source-only model for a fixed number of steps "
+    "with Adam (the paper's BonnetalPS setting); SGD at 0.07 diverged when fine-tuning at this "
+    "scale. Model selection uses source-validation PQ, never target labels.",
+    "- **Seeds.** Three seeds on the main pair, one elsewhere: differences within a standard "
+    "deviation are not evidence either way.",
+    "- **IMN.** Besides the end-to-end gradient, IMN regresses the monotone 1-D transport map of "
+    "the "
+    "target intensities onto the source's (its affine part fitted like batch-norm statistics); "
+    "the paper's IMN is trained end to end only, which at this scale does not move it far enough "
+    "(nuScenes-style intensities sit about 3 standard deviations below KITTI-style ones).",
+]

@@ -1,0 +1,237 @@
+"""Execute a benchmark plan: data, preprocessing, training runs, evaluations, extra measurements.
+
+Every step leaves a file that says it is done, and a rerun skips what is done, so an interrupted
+benchmark resumes (a training run killed half-way resumes from its last.pt):
+
+* the synthetic worlds: ``scripts/demo-data.sh`` (its own stamps);
+* preprocessing: the pipeline's stage cache (a rerun does no work);
+* a run: ``<runs_dir>/<run>/result.json``; an evaluation: ``<run>/eval-<name>.json``;
+* the measurements: ``<runs_dir>/extra/*.json|txt``.
+
+Training and evaluation run as the commands a user types (``adaptlps-train``, ``adaptlps-eval``),
+one process each, their output in ``<run>/train.log`` and ``<run>/eval-<name>.log``. Wall times go
+to ``<runs_dir>/timings.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+from adaptlps.bench.plan import Plan, Run, train_args
+from adaptlps.shared.errors import AdaptLPSError
+
+__all__ = ["Runner"]
+
+
+class Runner:
+    """Runs a plan from the repository root (where pipelines.toml and scripts/ are).
+
+    Args:
+        plan: what to run.
+        root: the folder holding pipelines.toml (commands run there).
+        log: where progress lines go.
+        workers: preprocessing processes.
+        shards: the shards folder (default: pipelines.toml's [run] shards_dir).
+    """
+
+    def __init__(
+        self,
+        plan: Plan,
+        root: Path,
+        log: Callable[[str], None] = print,
+        workers: int = 2,
+        shards: str | Path | None = None,
+    ):
+        self.plan, self.root, self.log, self.workers = plan, Path(root), log, workers
+        self.runs_dir = plan.config.runs_dir
+        self.runs_dir.mkdir(parents=True, exist_ok=True)
+        self.timings_path = self.runs_dir / "timings.json"
+        self.timings = (
+            json.loads(self.timings_path.read_text()) if self.timings_path.exists() else {}
+        )
+        self.bin = Path(sys.executable).parent
+        self.t0 = time.perf_counter()
+        if shards is None:
+            from adaptlps.preprocess.config import load_config
+
+            shards = load_config(plan.config.config_path).run.shards_dir
+        self.shards = str(shards)
+
+    # -- bookkeeping --
+
+    def _say(self, message: str) -> None:
+        self.log(f"[{time.perf_counter() - self.t0:7.0f} s] {message}")
+
+    def _timed(self, key: str, seconds: float, **extra) -> None:
+        self.timings[key] = {"seconds": round(seconds, 2), **extra}
+        tmp = self.timings_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.timings, indent=2))
+        os.replace(tmp, self.timings_path)
+
+    def _command(self, args: list[str], log_path: Path) -> float:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        t = time.perf_counter()
+        with open(log_path, "w") as out:
+            code = subprocess.call(args, cwd=self.root, stdout=out, stderr=subprocess.STDOUT)
+        seconds = time.perf_counter() - t
+        if code != 0:
+            tail = log_path.read_text().strip().splitlines()[-5:]
+            raise AdaptLPSError(
+                f"{' '.join(args[:3])} ... failed (exit {code}); see {log_path}:\n  "
+                + "\n  ".join(tail)
+            )
+        return seconds
+
+    # -- the steps --
+
+    def all(self) -> None:
+        """Everything, in order."""
+        self.data()
+        self.preprocess()
+        for run in self.plan.runs:
+            self.train(run)
+            self.evaluate(run)
+        self.extras()
+        self._timed("benchmark", time.perf_counter() - self.t0)
+
+    def data(self) -> None:
+        """The synthetic worlds (skipped when their stamps exist)."""
+        self._say("synthetic worlds (scripts/demo-data.sh)")
+        env = dict(os.environ, BIN=str(self.bin))
+        t = time.perf_counter()
+        subprocess.run(["bash", "scripts/demo-data.sh"], cwd=self.root, env=env, check=True)
+        self._timed("data", time.perf_counter() - t)
+
+    def preprocess(self) -> None:
+        """Virtual, target and source shards of every pair (the stage cache makes reruns free)."""
+        from adaptlps.preprocess.config import load_config
+        from adaptlps.preprocess.runner import Pipeline, make_executor
+
+        cfg = load_config(self.plan.config.config_path)
+        for pair_cfg, uncorrected in self.plan.preprocessing():
+            pair = cfg.pair(pair_cfg.name)
+            if uncorrected:  # the ablation's M1 also needs stores without pose correction
+                shards = replace(pair.stages.shards, uncorrected=True)
+                pair = replace(pair, stages=replace(pair.stages, shards=shards))
+            self._say(f"preprocessing {pair.name}{' (+ uncorrected)' if uncorrected else ''}")
+            t = time.perf_counter()
+            with make_executor(self.workers, None) as ex:
+                report = Pipeline(cfg, ex, progress=False).virtual_scans(pair)
+            seconds = time.perf_counter() - t
+            stage_s = {k: round(v, 2) for k, v in report.seconds.items()}
+            self._timed(
+                f"preprocess/{pair.name}",
+                seconds,
+                computed=dict(report.computed),
+                stage_seconds=stage_s,
+            )
+
+    def train(self, run: Run) -> None:
+        """One training run (skipped when done; resumed when interrupted)."""
+        out = self.runs_dir / run.name
+        if (out / "result.json").exists():
+            return
+        args = [str(self.bin / "adaptlps-train"), self.shards, *train_args(run, self.runs_dir)]
+        if (out / "last.pt").exists():
+            args.append("--resume")
+        elif out.exists():
+            shutil.rmtree(out)  # a run that never checkpointed: start it again
+        self._say(f"train {run.name} ({run.method}, {run.settings['steps']} steps)")
+        seconds = self._command(args, out.parent / f"{out.name}.train.log")
+        self._timed(f"train/{run.name}", seconds, steps=run.settings["steps"])
+
+    def evaluate(self, run: Run) -> None:
+        """The run's evaluations of its best checkpoint (each skipped when done)."""
+        out = self.runs_dir / run.name
+        for ev in run.evals:
+            path = out / f"eval-{ev.name}.json"
+            if path.exists():
+                continue
+            args = [
+                str(self.bin / "adaptlps-eval"),
+                str(out / "best.pt"),
+                self.shards,
+                "--json",
+                str(path),
+                "--calibration",
+                ev.calibration,
+                "--dataset",
+                ev.dataset,
+                "--role",
+                ev.role,
+                "--workers",
+                "1",
+            ]
+            seconds = self._command(args, out / f"eval-{ev.name}.log")
+            self._timed(f"eval/{run.name}/{ev.name}", seconds)
+
+    def extras(self) -> None:
+        """Fidelity of the main pair, PDC against PDC-Lite, our OT solver against POT."""
+        extra = self.runs_dir / "extra"
+        extra.mkdir(exist_ok=True)
+        main = self.plan.config.main_pair
+        fidelity = extra / "fidelity.json"
+        if not fidelity.exists():
+            self._say(f"fidelity of {main.name}")
+            seconds = self._command(
+                [
+                    str(self.bin / "adaptlps-preprocess"),
+                    "fidelity",
+                    "--pair",
+                    main.name,
+                    "--no-progress",
+                    "--json",
+                    str(fidelity),
+                ],
+                extra / "fidelity.log",
+            )
+            self._timed("extra/fidelity", seconds)
+        # PDC and PDC-Lite on the main pair's AdaptLPS model: the same evaluation three times.
+        adapt = self.plan.run(f"{main.name}/adaptlps/s{self.plan.config.seeds[0]}")
+        for calibration in ("none", "pdc-lite", "pdc"):
+            path = extra / f"calibration-{calibration}.json"
+            if path.exists():
+                continue
+            self._say(f"calibration {calibration} on {adapt.name}")
+            args = [
+                str(self.bin / "adaptlps-eval"),
+                str(self.runs_dir / adapt.name / "best.pt"),
+                self.shards,
+                "--json",
+                str(path),
+                "--calibration",
+                calibration,
+                "--workers",
+                "1",
+            ]
+            seconds = self._command(args, extra / f"calibration-{calibration}.log")
+            self._timed(f"extra/calibration-{calibration}", seconds)
+        ot_log = extra / "bench_ot.txt"
+        if not ot_log.exists():
+            self._say("OT solver against POT (benchmarks/bench_ot.py)")
+            tmp = extra / "bench_ot.tmp"
+            seconds = self._command(
+                [
+                    str(self.bin / "python"),
+                    "benchmarks/bench_ot.py",
+                    "--n",
+                    "1024",
+                    "2048",
+                    "4096",
+                    "--reg",
+                    "0.05",
+                    "--repeat",
+                    "2",
+                ],
+                tmp,
+            )
+            os.replace(tmp, ot_log)
+            self._timed("extra/bench_ot", seconds)

@@ -1,0 +1,199 @@
+"""The paper's tables from the evaluations a benchmark wrote (pure functions over their metrics).
+
+Every table takes ``lookup(run_name, eval_name) -> metrics | None`` (the ``metrics`` of an
+``adaptlps-eval`` JSON, values in [0, 1]) and returns Markdown. A missing evaluation shows as
+"n/a", so a partial benchmark still reports what it has. Numbers are percentages with one
+decimal; with several seeds, mean ± standard deviation (sample, n - 1).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from adaptlps.bench.plan import Plan
+from adaptlps.shared.labels import SEM13
+
+__all__ = [
+    "PANOPTIC",
+    "file_lookup",
+    "gap_closed",
+    "mean_std",
+    "table1",
+    "table2",
+    "table3",
+    "table4",
+]
+
+Lookup = Callable[[str, str], dict | None]
+PANOPTIC = ("PQ", "SQ", "RQ", "PQ_th", "SQ_th", "RQ_th", "PQ_st", "SQ_st", "RQ_st", "mIoU")
+HEADER = {"PQ_th": "PQ<sup>Th</sup>", "SQ_th": "SQ<sup>Th</sup>", "RQ_th": "RQ<sup>Th</sup>"}
+HEADER |= {k.replace("_th", "_st"): v.replace("Th", "St") for k, v in HEADER.items()}
+METHOD_NAMES = {
+    "source-only": "No adaptation",
+    "gca": "GCA",
+    "udabp": "UDABP",
+    "adaptlps": "AdaptLPS",
+    "oracle": "Target oracle",
+}
+
+
+def file_lookup(runs_dir: Path) -> Lookup:
+    """A lookup reading ``<runs_dir>/<run>/eval-<name>.json``."""
+
+    def lookup(run: str, name: str) -> dict | None:
+        path = Path(runs_dir) / run / f"eval-{name}.json"
+        if not path.exists():
+            return None
+        return json.loads(path.read_text())["metrics"]
+
+    return lookup
+
+
+def _value(metrics: dict | None, key: str) -> float:
+    if metrics is None:
+        return math.nan
+    v = metrics.get(key)
+    return math.nan if v is None else float(v)
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float, int]:
+    """(mean, sample standard deviation, count) of the finite values (NaN when none)."""
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], float)
+    if v.size == 0:
+        return math.nan, math.nan, 0
+    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else math.nan, int(v.size)
+
+
+def fmt(values: Sequence[float]) -> str:
+    """One cell: ``12.3`` for one value, ``12.3 ± 0.4`` for several, ``n/a`` for none (x100)."""
+    mean, std, n = mean_std(values)
+    if n == 0:
+        return "n/a"
+    return f"{100 * mean:.1f}" if n == 1 else f"{100 * mean:.1f} ± {100 * std:.1f}"
+
+
+def gap_closed(method: float, baseline: float, oracle: float) -> float:
+    """(method - no adaptation) / (oracle - no adaptation); NaN when the gap is not positive."""
+    gap = oracle - baseline
+    if not (math.isfinite(method) and math.isfinite(gap)) or gap <= 1e-9:
+        return math.nan
+    return (method - baseline) / gap
+
+
+def _row(cells: Sequence[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    align = ["---"] + ["---:"] * (len(header) - 1)
+    return "\n".join([_row(header), _row(align), *(_row(r) for r in rows)])
+
+
+def table1(plan: Plan, lookup: Lookup) -> str:
+    """Table I: PQ of a model trained on one dataset's own scans, tested on each dataset."""
+    rows = []
+    for run in plan.tagged("table1"):
+        source = run.tags[1]
+        for ev in run.evals:
+            kind = "in-domain" if ev.dataset == source else "cross-domain"
+            rows.append([source, ev.dataset, kind, fmt([_value(lookup(run.name, ev.name), "PQ")])])
+    return _table(["Source", "Target", "", "PQ"], rows)
+
+
+def _seeds(plan: Plan, pair: str, method: str) -> list[str]:
+    return [r.name for r in plan.tagged("table2", pair, method)]
+
+
+def _metric_values(lookup: Lookup, runs: Sequence[str], ev: str, key: str) -> list[float]:
+    return [_value(lookup(r, ev), key) for r in runs]
+
+
+def table2(plan: Plan, lookup: Lookup, pair: str) -> str:
+    """Table II for one pair: every method's panoptic metrics, the oracle and the gap closed."""
+    target = next(p.target for p in plan.config.pairs if p.name == pair)
+    oracle = [r.name for r in plan.tagged("oracle", target)]
+    so = _seeds(plan, pair, "source-only")
+    entries = [
+        ("No adaptation", so, "target"),
+        ("No adaptation + PDC-Lite", so, "target-pdc-lite"),
+        ("GCA", _seeds(plan, pair, "gca"), "target"),
+        ("UDABP", _seeds(plan, pair, "udabp"), "target"),
+        ("AdaptLPS", _seeds(plan, pair, "adaptlps"), "target"),
+        ("AdaptLPS without PDC-Lite", _seeds(plan, pair, "adaptlps"), "target-no-calibration"),
+        ("Target oracle", oracle, "target"),
+    ]
+    base = mean_std(_metric_values(lookup, so, "target", "PQ"))[0]
+    top = mean_std(_metric_values(lookup, oracle, "target", "PQ"))[0]
+    rows = []
+    for label, runs, ev in entries:
+        cells = [label] + [fmt(_metric_values(lookup, runs, ev, k)) for k in PANOPTIC]
+        pq = mean_std(_metric_values(lookup, runs, ev, "PQ"))[0]
+        closed = gap_closed(pq, base, top)
+        no_gap = label.startswith(("No adaptation", "Target oracle"))
+        cells.append("" if no_gap else ("n/a" if math.isnan(closed) else f"{100 * closed:.0f}%"))
+        rows.append(cells)
+    header = ["Method", *(HEADER.get(k, k) for k in PANOPTIC), "gap closed"]
+    return _table(header, rows)
+
+
+def gap_summary(plan: Plan, lookup: Lookup) -> dict[str, dict[str, float]]:
+    """Pair -> method -> gap closed (PQ means), for the verdict and its figure."""
+    out = {}
+    for pair in plan.config.pairs:
+        oracle = [r.name for r in plan.tagged("oracle", pair.target)]
+        base = mean_std(
+            _metric_values(lookup, _seeds(plan, pair.name, "source-only"), "target", "PQ")
+        )[0]
+        top = mean_std(_metric_values(lookup, oracle, "target", "PQ"))[0]
+        out[pair.name] = {
+            m: gap_closed(
+                mean_std(_metric_values(lookup, _seeds(plan, pair.name, m), "target", "PQ"))[0],
+                base,
+                top,
+            )
+            for m in ("gca", "udabp", "adaptlps")
+        }
+    return out
+
+
+def table3(plan: Plan, lookup: Lookup) -> str:
+    """Table III: 13-class IoU and mIoU of the semantic-only variant."""
+    names = SEM13.names[1:]
+    rows = []
+    for run in plan.tagged("table3"):
+        m = lookup(run.name, "target")
+        classes = (m or {}).get("classes", {})
+        cells = [METHOD_NAMES[run.tags[1]]]
+        cells += [fmt([_value(classes.get(n), "IoU")]) for n in names]
+        cells.append(fmt([_value(m, "mIoU")]))
+        rows.append(cells)
+    return _table(["Method", *names, "mIoU"], rows)
+
+
+ABLATION = (  # name, (PC, IMN, PDC-Lite, MS-FSOT, IAS), (run kind, evaluation)
+    ("M1", (0, 0, 0, 0, 0), ("ablation-M1", "target")),
+    ("M2", (1, 0, 0, 0, 0), ("source-only", "target")),
+    ("M3", (1, 1, 0, 0, 0), ("ablation-M3", "target")),
+    ("M4", (1, 1, 1, 0, 0), ("ablation-M3", "target-pdc-lite")),
+    ("M5", (1, 1, 1, 1, 0), ("ablation-M5", "target")),
+    ("M6", (1, 1, 1, 1, 1), ("adaptlps", "target")),
+)
+
+
+def table4(plan: Plan, lookup: Lookup) -> str:
+    """Table IV: the ablation M1-M6 on the main pair, mean ± std over the seeds."""
+    pair = plan.config.main_pair.name
+    rows = []
+    for name, flags, (kind, ev) in ABLATION:
+        runs = [f"{pair}/{kind}/s{seed}" for seed in plan.config.seeds]
+        cells = [name, *("✓" if f else "" for f in flags)]
+        cells += [fmt(_metric_values(lookup, runs, ev, k)) for k in PANOPTIC[:-1]]
+        rows.append(cells)
+    header = ["Model", "PC", "IMN", "PDC-Lite", "MS-FSOT", "IAS"]
+    header += [HEADER.get(k, k) for k in PANOPTIC[:-1]]
+    return _table(header, rows)

@@ -1,0 +1,145 @@
+import math
+from pathlib import Path
+
+import pytest
+
+from adaptlps.bench import tables
+from adaptlps.bench.plan import load_benchmark, make_plan, train_args
+from adaptlps.shared.errors import ConfigError
+from adaptlps.train.config import TrainConfig
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def full():
+    return make_plan(load_benchmark(REPO / "pipelines.toml"))
+
+
+def test_the_repository_plan_is_complete_and_ordered(full):
+    names = [r.name for r in full.runs]
+    assert len(names) == len(set(names))
+    for k, run in enumerate(full.runs):
+        if run.init_from:
+            assert run.init_from in names[:k], run.name  # trained before its user
+    cfg = full.config
+    assert [p.name for p in cfg.pairs] == [
+        "kitti-to-nuscenes",
+        "kitti-to-pandaset",
+        "nuscenes-to-pandaset",
+    ]
+    main = cfg.main_pair.name
+    assert len(full.tagged("table2", main, "adaptlps")) == len(cfg.seeds) == 3
+    assert len(full.tagged("table2", "kitti-to-pandaset", "adaptlps")) == 1
+    assert {r.tags[1] for r in full.tagged("oracle")} == {"nuscenes", "pandaset"}
+    assert {r.tags[1] for r in full.tagged("table1")} == {"kitti", "nuscenes"}
+    assert len(full.tagged("table4")) == 3 * len(cfg.seeds)
+    assert [r.tags[1] for r in full.tagged("table3")] == ["source-only", "gca", "udabp", "adaptlps"]
+    # the published baselines run without AdaptLPS's components
+    for run in full.tagged("table2", main, "gca") + full.tagged("table2", main, "udabp"):
+        assert run.settings["imn"] is False and run.settings["pdc_lite"] is False
+    for run in full.tagged("table3"):
+        assert run.settings["semantic_only"] and run.settings["label_space"] == "sem13"
+    m1 = full.tagged("table4", "M1")[0]
+    assert m1.settings["pose_corrected"] is False
+    assert [(p.name, u) for p, u in full.preprocessing()][0] == ("kitti-to-nuscenes", True)
+
+
+def test_every_run_is_a_valid_train_config(full, tmp_path):
+    from adaptlps.train.config import TrainConfig as T
+
+    for run in full.runs:
+        args = train_args(run, tmp_path)
+        assert args[:2] == ["--method", run.method]
+        overrides = [a for a in args[2:] if a != "--set"]
+        cfg = T.load(None, [f"method={run.method}", *overrides])
+        assert cfg.steps == run.settings["steps"] and cfg.seed == run.settings["seed"]
+        if run.init_from:
+            assert cfg.init_from == str(tmp_path / run.init_from / "best.pt")
+        assert cfg.out_dir == str(tmp_path / run.name)
+
+
+def test_quick_variant_is_one_pair_one_seed():
+    plan = make_plan(load_benchmark(REPO / "pipelines.toml", quick=True))
+    assert [p.name for p in plan.config.pairs] == ["kitti-to-nuscenes"]
+    assert plan.config.seeds == (0,) and plan.config.semantic_pair is None
+    assert plan.config.runs_dir.name == "benchmark-quick"
+    assert sum(r.settings["steps"] for r in plan.runs) < sum(
+        r.settings["steps"] for r in make_plan(load_benchmark(REPO / "pipelines.toml")).runs
+    )
+
+
+def test_bad_benchmark_tables(tmp_path):
+    base = (REPO / "pipelines.toml").read_text()
+    bad = tmp_path / "p.toml"
+    bad.write_text(base.replace('main_pair = "kitti-to-nuscenes"', 'main_pair = "kitti-to-mars"'))
+    with pytest.raises(ConfigError, match="kitti-to-mars.*not a \\[pairs\\] entry"):
+        load_benchmark(bad)
+    bad.write_text(base.replace("ablation = true", "ablations = true"))
+    with pytest.raises(ConfigError, match="unknown key.*ablations"):
+        load_benchmark(bad)
+    bad.write_text(base.replace("adapt_steps = 120", "adapt_steps = 0"))
+    with pytest.raises(ConfigError, match="adapt_steps must be at least 1"):
+        load_benchmark(bad)
+    bad.write_text("[run]\n")
+    with pytest.raises(ConfigError, match="no \\[benchmark\\] table"):
+        load_benchmark(bad)
+
+
+def test_mean_std_format_and_gap_closed():
+    assert tables.fmt([0.1234]) == "12.3"
+    assert tables.fmt([0.1, 0.2, 0.3]) == "20.0 ± 10.0"
+    assert tables.fmt([math.nan, None]) == "n/a"
+    assert tables.gap_closed(0.3, 0.1, 0.5) == pytest.approx(0.5)
+    assert tables.gap_closed(0.05, 0.1, 0.5) == pytest.approx(-0.125)  # worse than nothing
+    assert math.isnan(tables.gap_closed(0.3, 0.5, 0.5))  # no gap to close
+
+
+def _fake_lookup(plan, pq):
+    # Every evaluation of a run of method m gets PQ pq[m]; others are missing.
+    def lookup(run, ev):
+        r = plan.run(run) if any(x.name == run for x in plan.runs) else None
+        if r is None:
+            return None
+        key = r.tags[2] if r.tags[0] == "table2" else r.tags[0]
+        if key not in pq:
+            return None
+        return {k: pq[key] for k in tables.PANOPTIC} | {"classes": {}}
+
+    return lookup
+
+
+def test_table2_and_verdict_from_a_fake_run(full):
+    from adaptlps.bench.report import _verdict
+
+    pq = {"source-only": 0.10, "gca": 0.20, "udabp": 0.15, "adaptlps": 0.30, "oracle": 0.50}
+    lookup = _fake_lookup(full, pq)
+    text = tables.table2(full, lookup, "kitti-to-nuscenes")
+    rows = {line.split(" | ")[0].strip("| "): line for line in text.splitlines()}
+    assert rows["AdaptLPS"].endswith("50% |") and rows["GCA"].endswith("25% |")
+    assert "10.0 ± 0.0" in rows["No adaptation"]  # three seeds
+    verdict = " ".join(_verdict(full, lookup))
+    assert "closes more of the gap" in verdict and "does not" not in verdict
+    worse = _fake_lookup(full, dict(pq, adaptlps=0.12))
+    assert "**It does not** on: kitti-to-nuscenes" in " ".join(_verdict(full, worse))
+    none = tables.table2(full, lambda run, ev: None, "kitti-to-pandaset")
+    assert "n/a" in none
+
+
+def test_table4_marks_the_components(full):
+    text = tables.table4(full, lambda run, ev: None)
+    lines = text.splitlines()
+    assert lines[2].startswith("| M1 |  |  |  |  |  |")
+    assert lines[-1].startswith("| M6 | ✓ | ✓ | ✓ | ✓ | ✓ |")
+
+
+def test_settings_keys_are_train_config_fields(full):
+    fields = set(TrainConfig.__dataclass_fields__)
+    for run in full.runs:
+        assert set(run.settings) <= fields, run.name
+
+
+def test_fine_tuning_runs_get_the_adapt_settings(full):
+    for run in full.runs:
+        tuned = bool(run.init_from)
+        assert (run.settings.get("optimizer") == "adam") == tuned, run.name

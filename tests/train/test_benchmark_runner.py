@@ -1,0 +1,97 @@
+"""The benchmark's runner and report end to end on tiny synthetic shard stores."""
+
+from pathlib import Path
+
+import pytest
+
+from adaptlps.bench.plan import BenchmarkConfig, Pair, make_plan
+from adaptlps.bench.report import write_report
+from adaptlps.bench.runner import Runner
+
+
+def _tiny_plan(tmp_path, write_store):
+    shards = tmp_path / "shards"
+    pair = ("synth-src", "synth-tgt")
+    for role, split, n, seed, h in (
+        ("virtual", "train", 4, 1, 32),
+        ("virtual", "val", 2, 2, 32),
+        ("target", "train", 4, 3, 32),
+        ("target", "val", 2, 4, 32),
+        ("source", "train", 4, 5, 64),
+        ("source", "val", 2, 6, 64),
+    ):
+        write_store(shards / f"{role}-{split}.zarr", role, split, n, seed=seed, H=h, datasets=pair)
+    p = Pair("synth", *pair)
+    cfg = BenchmarkConfig(
+        pairs=(p,),
+        main_pair=p,
+        semantic_pair=None,
+        seeds=(0,),
+        source_steps=2,
+        adapt_steps=1,
+        steps_per_epoch=1,
+        ablation=False,
+        runs_dir=tmp_path / "runs",
+        report=tmp_path / "reports" / "bench.md",
+        train={
+            "model.width": 8,
+            "model.decoder_width": 16,
+            "model.head_width": 8,
+            "batch_size": 2,
+            "crop_width": 128,
+            "workers": 0,
+            "eval_batch_size": 2,
+            "optimizer": "adam",
+            "lr": 1e-3,
+        },
+    )
+    return make_plan(cfg), shards
+
+
+def test_source_only_adaptlps_and_oracle_runs_make_table_2(tmp_path, write_store):
+    plan, shards = _tiny_plan(tmp_path, write_store)
+    cfg = plan.config
+    runs = [
+        plan.run("synth/source-only/s0"),
+        plan.run("synth/adaptlps/s0"),
+        plan.run("synth-tgt/oracle"),
+    ]
+    runner = Runner(plan, Path.cwd(), log=lambda _: None, shards=shards)
+    for run in runs:
+        runner.train(run)
+        runner.evaluate(run)
+    assert set(runner.timings) == {f"train/{r.name}" for r in runs} | {
+        f"eval/{r.name}/{e.name}" for r in runs for e in r.evals
+    }
+    report = write_report(plan, shards, with_figures=False).read_text()
+    table2 = report.split("## Table II")[1].split("\n## ")[0]
+    rows = {line.split(" | ")[0].strip("| "): line for line in table2.splitlines() if "|" in line}
+    metrics = {k: v.rsplit("|", 2)[0] for k, v in rows.items()}  # the gap closed may be n/a
+    assert "n/a" not in metrics["AdaptLPS"] and "n/a" not in metrics["Target oracle"]
+    assert rows["GCA"].count("n/a") >= 10  # not run
+    assert (cfg.runs_dir / "synth/adaptlps/s0/eval-target-no-calibration.json").exists()
+
+
+@pytest.mark.slow
+def test_every_run_evaluation_and_the_report_on_tiny_stores(tmp_path, write_store):
+    plan, shards = _tiny_plan(tmp_path, write_store)
+    cfg = plan.config
+    runner = Runner(plan, Path.cwd(), log=lambda _: None, shards=shards)
+    for run in plan.runs:
+        runner.train(run)
+        runner.evaluate(run)
+    for run in plan.runs:
+        assert (cfg.runs_dir / run.name / "result.json").exists(), run.name
+        for ev in run.evals:
+            assert (cfg.runs_dir / run.name / f"eval-{ev.name}.json").exists()
+    # a rerun does nothing
+    before = dict(runner.timings)
+    for run in plan.runs:
+        runner.train(run)
+        runner.evaluate(run)
+    assert runner.timings == before
+    report = write_report(plan, shards).read_text()
+    assert "## Table II" in report and "| AdaptLPS |" in report
+    assert "n/a" not in report.split("## Table II")[1].split("## ")[0].split("Target oracle")[0]
+    figures = cfg.report.parent / "bench-figures"
+    assert (figures / "qualitative-synth.png").exists() and (figures / "per-class-pq.png").exists()
