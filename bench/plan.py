@@ -56,6 +56,7 @@ class BenchmarkConfig:
     adapt_steps: int = 120
     steps_per_epoch: int = 40
     ablation: bool = True
+    ot_sizes: tuple[int, ...] = (1024, 2048, 4096)
     runs_dir: Path = Path("runs/benchmark")
     report: Path = Path("reports/benchmark.md")
     train: dict = field(default_factory=dict)
@@ -70,6 +71,7 @@ _SCALARS = {
     "adapt_steps",
     "steps_per_epoch",
     "ablation",
+    "ot_sizes",
     "runs_dir",
     "report",
 }
@@ -132,6 +134,7 @@ def load_benchmark(config_path: str | Path = "pipelines.toml", quick: bool = Fal
     cfg = replace(
         cfg,
         seeds=tuple(int(s) for s in cfg.seeds),
+        ot_sizes=tuple(int(n) for n in cfg.ot_sizes),
         runs_dir=base / Path(cfg.runs_dir),
         report=base / Path(cfg.report),
     )

@@ -184,7 +184,7 @@ def _figures(plan: Plan, runs_dir: Path, shards_dir: Path, fig_dir: Path, lookup
             "No adaptation": predict_scan(
                 runs_dir / names["source-only"] / "best.pt", shards_dir, n_scans // 2
             ),
-            f"{best.upper()} (best baseline)": predict_scan(
+            best.upper(): predict_scan(
                 runs_dir / names[best] / "best.pt", shards_dir, n_scans // 2
             ),
             "AdaptLPS": predict_scan(ckpt, shards_dir, n_scans // 2),
@@ -195,9 +195,10 @@ def _figures(plan: Plan, runs_dir: Path, shards_dir: Path, fig_dir: Path, lookup
             scan["mask"],
             scan["semantic"],
             preds,
-            baseline=f"{best.upper()} (best baseline)",
+            baseline=best.upper(),
             ours="AdaptLPS",
-            title=f"{pair.source} -> {pair.target}, target validation scan {n_scans // 2}",
+            title=f"{pair.source} -> {pair.target}, target validation scan {n_scans // 2}; "
+            f"{best.upper()} is the best baseline on this pair",
         )
         out.append(f"![qualitative {pair.name}]({path.parent.name}/{path.name})")
     main = plan.config.main_pair.name
@@ -388,7 +389,10 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
             "",
             *(f"{f}\n" for f in _figures(plan, runs_dir, shards_dir, fig_dir, lookup)),
         ]
-    L += ["## Where this differs from the paper, and why", "", *DIFFERENCES]
+    n = len(cfg.seeds)
+    seeds = f"{n} seeds on the main pair, one elsewhere" if n > 1 else "One seed"
+    L += ["## Where this differs from the paper, and why", ""]
+    L += [d.format(seeds=seeds) for d in DIFFERENCES]
     tmp = report.with_suffix(".tmp")
     tmp.write_text("\n".join(L) + "\n")
     os.replace(tmp, report)
@@ -408,8 +412,8 @@ DIFFERENCES = [
     "- **Protocol.** Adapting methods fine-tune the source-only model for a fixed number of steps "
     "with Adam (the paper's BonnetalPS setting); SGD at 0.07 diverged when fine-tuning at this "
     "scale. Model selection uses source-validation PQ, never target labels.",
-    "- **Seeds.** Three seeds on the main pair, one elsewhere: differences within a standard "
-    "deviation are not evidence either way.",
+    "- **Seeds.** {seeds}: differences within a standard deviation (or, with one seed, "
+    "of a few points) are not evidence either way.",
     "- **IMN.** Besides the end-to-end gradient, IMN regresses the monotone 1-D transport map of "
     "the "
     "target intensities onto the source's (its affine part fitted like batch-norm statistics); "
