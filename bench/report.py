@@ -96,11 +96,10 @@ def _virtual_rates(plan: Plan, timings: dict, shards_dir: Path) -> list[str]:
             if s.role == "virtual"
             and s.attrs.get("source_dataset") == pair.source
             and s.attrs.get("target_dataset") == pair.target
-            and s.attrs.get("pose_corrected", True)
-        )
+        )  # with and without pose correction: both were ray cast
         if not t:
             continue
-        if t["computed"].get("raycast", 0) == 0:
+        if not any(v for k, v in t["computed"].items() if k.startswith("raycast")):
             lines.append(f"| {pair.name} | {scans} | cached | |")
             continue
         stage = ", ".join(f"{k} {v:.1f} s" for k, v in t.get("stage_seconds", {}).items())
@@ -111,7 +110,7 @@ def _virtual_rates(plan: Plan, timings: dict, shards_dir: Path) -> list[str]:
     if not lines:
         return []
     return [
-        "| pair | virtual scans | wall time | scans/s | stages |",
+        "| pair | virtual scans (all variants) | wall time | scans/s | stages (CPU, all workers) |",
         "|---|---:|---:|---:|---|",
         *lines,
     ]
