@@ -290,6 +290,10 @@ class ShardWriter:
         self.with_points = with_points
         self._points: list[tuple[np.ndarray, ...]] = []
         self._written = np.zeros(n_scans, dtype=bool)
+        # frame and sequence are one chunk each: kept here and written once by close(), since a
+        # write per scan would read, decompress and rewrite the whole chunk every time.
+        self._frame = np.zeros(n_scans, np.int32)
+        self._sequence = np.zeros(n_scans, np.int32)
 
     def write(
         self,
@@ -317,8 +321,8 @@ class ShardWriter:
             self.semantic[i] = semantic
         if instance is not None:
             self.instance[i] = instance
-        self.frame[i] = frame
-        self.sequence[i] = sequence
+        self._frame[i] = frame
+        self._sequence[i] = sequence
         self._written[i] = True
         if self.with_points:
             if points is None:
@@ -332,6 +336,9 @@ class ShardWriter:
         if not self._written.all():
             missing = np.flatnonzero(~self._written)[:5].tolist()
             raise RuntimeError(f"shard store closed with unwritten scans {missing}")
+        if len(self._frame):
+            self.frame[:] = self._frame
+            self.sequence[:] = self._sequence
         if not self.with_points:
             return
         counts = [len(p[0]) for p in self._points]
