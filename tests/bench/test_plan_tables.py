@@ -78,7 +78,7 @@ def test_bad_benchmark_tables(tmp_path):
     bad.write_text(base.replace("ablation = true", "ablations = true"))
     with pytest.raises(ConfigError, match="unknown key.*ablations"):
         load_benchmark(bad)
-    bad.write_text(base.replace("adapt_steps = 120", "adapt_steps = 0"))
+    bad.write_text(base.replace("adapt_steps = 80", "adapt_steps = 0"))
     with pytest.raises(ConfigError, match="adapt_steps must be at least 1"):
         load_benchmark(bad)
     bad.write_text("[run]\n")
