@@ -63,11 +63,15 @@ def run_cmd(config: str, quick: bool, workers: int, no_figures: bool) -> None:
     try:
         plan = _plan(config, quick)
         runner = Runner(plan, Path(config).resolve().parent, log=click.echo, workers=workers)
-        runner.all()
+        failed = runner.all()
         path = write_report(plan, runner.shards, with_figures=not no_figures)
     except AdaptLPSError as err:
         raise click.ClickException(str(err)) from None
     click.echo(f"wrote {path}")
+    if failed:
+        raise click.ClickException(
+            f"{len(failed)} run(s) failed (listed in the report): {', '.join(failed)}"
+        )
 
 
 @main.command("report")

@@ -301,6 +301,10 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
             "</details>",
         ]
     L += ["", "## Verdict", "", *_verdict(plan, lookup)]
+    failed = _read_json(runs_dir / "failed.json") or {}
+    if failed:
+        L += ["", f"**{len(failed)} run(s) failed**; their numbers read n/a:", ""]
+        L += [f"- `{name}`: {why.splitlines()[0]}" for name, why in failed.items()]
     L += [
         "",
         "## Table I: PQ without adaptation, in-domain and cross-domain",

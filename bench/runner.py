@@ -92,15 +92,35 @@ class Runner:
 
     # -- the steps --
 
-    def all(self) -> None:
-        """Everything, in order."""
+    def all(self) -> dict[str, str]:
+        """Everything, in order; a run that fails is recorded and the others go on.
+
+        Returns:
+            run name -> why it failed (also in ``<runs_dir>/failed.json``; the report lists it).
+            A rerun tries the failed runs again.
+        """
         self.data()
         self.preprocess()
+        failed: dict[str, str] = {}
         for run in self.plan.runs:
-            self.train(run)
-            self.evaluate(run)
-        self.extras()
+            if run.init_from in failed:
+                failed[run.name] = f"not run: the model it fine-tunes ({run.init_from}) failed"
+                continue
+            try:
+                self.train(run)
+                self.evaluate(run)
+            except AdaptLPSError as err:
+                failed[run.name] = str(err)
+                self._say(f"FAILED {run.name}: {str(err).splitlines()[0]}")
+        try:
+            self.extras()
+        except AdaptLPSError as err:
+            failed["extra measurements"] = str(err)
+        tmp = self.runs_dir / "failed.json.tmp"
+        tmp.write_text(json.dumps(failed, indent=2))
+        os.replace(tmp, self.runs_dir / "failed.json")
         self._timed("benchmark", time.perf_counter() - self.t0)
+        return failed
 
     def data(self) -> None:
         """The synthetic worlds (skipped when their stamps exist)."""

@@ -562,6 +562,7 @@ class Adapter(nn.Module):
         logs["ot_mass"] = float(result.mass.mean())
         if result.info is not None:
             logs["ot_iters"] = float(result.info.iterations)
+            logs["ot_float64_retry"] = float(result.info.float64_retry)
         return result.loss, logs
 
     def _valid_cells(self, mask, size):

@@ -37,6 +37,7 @@ How this one is fast and float32-safe:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from collections.abc import Sequence
@@ -69,6 +70,8 @@ class SinkhornInfo:
         log_u: (S, n) reg-scaled log potentials f / reg of the returned plan.
         log_v: (S, m) g / reg.
         omega: the over-relaxation factor in use at the end.
+        float64_retry: a float32 solve went non-finite and the problem was solved again in
+            float64 (the plan is returned in float32).
     """
 
     iterations: int
@@ -78,6 +81,7 @@ class SinkhornInfo:
     log_u: torch.Tensor
     log_v: torch.Tensor
     omega: float = 1.0
+    float64_retry: bool = False
 
 
 def _pair(reg_m: float | Sequence[float]) -> tuple[float, float]:
@@ -186,21 +190,22 @@ def sinkhorn_unbalanced(
         b = b.detach().to(dtype)
         cost = cost.detach().to(dtype)
         pool = _Threads(threads if cost.device.type == "cpu" else None)
+        args = (float(reg), rho1, rho2, max_iter, tol, translate, absorb_tau, omega, pool)
         try:
-            plan, info = _solve(
-                a,
-                b,
-                cost,
-                float(reg),
-                rho1,
-                rho2,
-                max_iter,
-                tol,
-                translate,
-                absorb_tau,
-                omega,
-                pool,
-            )
+            plan, info = _solve(a, b, cost, *args)
+            if dtype == torch.float32 and not _all_finite(plan):
+                # Rare float32 breakdowns (a row whose mass underflows again right after an
+                # absorption, seen once in a benchmark run): solve again in float64, which has
+                # the range to follow the potentials, and hand back float32.
+                plan, info = _solve(a.double(), b.double(), cost.double(), *args)
+                plan = plan.float()
+                info = dataclasses.replace(
+                    info,
+                    error=info.error.float(),
+                    log_u=info.log_u.float(),
+                    log_v=info.log_v.float(),
+                    float64_retry=True,
+                )
         finally:
             pool.restore()
 
@@ -218,15 +223,7 @@ def sinkhorn_unbalanced(
             warnings.warn(message, RuntimeWarning, stacklevel=2)
     if unbatched:
         plan = plan[0]
-        info = SinkhornInfo(
-            info.iterations,
-            info.error,
-            info.converged,
-            info.absorptions,
-            info.log_u[0],
-            info.log_v[0],
-            info.omega,
-        )
+        info = dataclasses.replace(info, log_u=info.log_u[0], log_v=info.log_v[0])
     return (plan, info) if return_info else plan
 
 

@@ -267,3 +267,29 @@ def test_cuda_float32_matches_cpu():
         *(torch.tensor(x, dtype=torch.float32, device="cuda") for x in (a, b, cost)), *args
     )
     assert rel(gpu.double().cpu().numpy(), cpu.numpy()) < 1e-4
+
+
+def test_a_float32_breakdown_is_solved_again_in_float64(monkeypatch):
+    import adaptlps.train.ot as ot_module
+
+    a, b, cost = random_problem(3, 40, 30)
+    a, b, cost = (torch.tensor(x, dtype=torch.float32) for x in (a, b, cost))
+    real = ot_module._solve
+    dtypes = []
+
+    def flaky(a_, b_, cost_, *args):
+        dtypes.append(cost_.dtype)
+        plan, info = real(a_, b_, cost_, *args)
+        if cost_.dtype == torch.float32:  # as the float32 breakdown seen in a benchmark run
+            plan = plan.clone()
+            plan[0, 0, 0] = math.nan
+        return plan, info
+
+    monkeypatch.setattr(ot_module, "_solve", flaky)
+    plan, info = sinkhorn_unbalanced(a, b, cost, 0.1, 1.0, tol=1e-6, return_info=True)
+    assert dtypes == [torch.float32, torch.float64] and info.float64_retry
+    assert plan.dtype == torch.float32 and bool(torch.isfinite(plan).all())
+    ref = pot_plan(a.double().numpy(), b.double().numpy(), cost.double().numpy(), 0.1, 1.0)
+    assert rel(plan.double().numpy(), ref) < 1e-4
+    monkeypatch.setattr(ot_module, "_solve", real)
+    assert not sinkhorn_unbalanced(a, b, cost, 0.1, 1.0, return_info=True)[1].float64_retry
