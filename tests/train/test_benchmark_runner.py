@@ -95,3 +95,29 @@ def test_every_run_evaluation_and_the_report_on_tiny_stores(tmp_path, write_stor
     assert "n/a" not in report.split("## Table II")[1].split("## ")[0].split("Target oracle")[0]
     figures = cfg.report.parent / "bench-figures"
     assert (figures / "qualitative-synth.png").exists() and (figures / "per-class-pq.png").exists()
+
+
+def test_a_failed_run_is_recorded_and_the_runs_built_on_it_skipped(tmp_path, write_store):
+    import json
+
+    from adaptlps.shared.errors import AdaptLPSError
+
+    plan, shards = _tiny_plan(tmp_path, write_store)
+    runner = Runner(plan, Path.cwd(), log=lambda _: None, shards=shards)
+    ran = []
+
+    def train(run):
+        if run.name == "synth/source-only/s0":
+            raise AdaptLPSError("boom")
+        ran.append(run.name)
+
+    runner.data = runner.preprocess = runner.extras = lambda: None
+    runner.train, runner.evaluate = train, lambda run: None
+    failed = runner.all()
+    assert failed["synth/source-only/s0"] == "boom"
+    for method in ("gca", "udabp", "adaptlps"):
+        assert "not run" in failed[f"synth/{method}/s0"]
+    assert ran == ["synth-tgt/oracle", "synth-src/raw-source"]  # the others went on
+    assert json.loads((plan.config.runs_dir / "failed.json").read_text()) == failed
+    report = write_report(plan, shards, with_figures=False).read_text()
+    assert "**4 run(s) failed**" in report and "`synth/source-only/s0`: boom" in report
