@@ -301,6 +301,13 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
             "</details>",
         ]
     L += ["", "## Verdict", "", *_verdict(plan, lookup)]
+    missing = [r.name for r in plan.runs if not (runs_dir / r.name / "result.json").exists()]
+    if missing:
+        L += [
+            "",
+            f"**Incomplete:** {len(missing)} of {len(plan.runs)} runs have not finished (their "
+            "numbers read n/a); rerunning the same command resumes the benchmark where it stopped.",
+        ]
     failed = _read_json(runs_dir / "failed.json") or {}
     if failed:
         L += ["", f"**{len(failed)} run(s) failed**; their numbers read n/a:", ""]
