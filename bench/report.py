@@ -137,14 +137,14 @@ def _calibration_times(runs_dir: Path, timings: dict) -> list[str]:
 
 def _verdict(plan: Plan, lookup) -> list[str]:
     gaps = tables.gap_summary(plan, lookup)
-    wins, losses = [], []
+    wins, losses, open_ = [], [], []
     for pair, g in gaps.items():
         ours = g["adaptlps"]
         best_name, best = max(
             ((m, g[m]) for m in ("gca", "udabp")), key=lambda x: -1e9 if math.isnan(x[1]) else x[1]
         )
         if math.isnan(ours) or math.isnan(best):
-            losses.append(f"{pair} (incomplete: a gap closed is n/a)")
+            open_.append(pair)
         elif ours > best:
             wins.append(
                 f"{pair} ({100 * ours:.0f}% against {best_name.upper()}'s {100 * best:.0f}%)"
@@ -160,6 +160,10 @@ def _verdict(plan: Plan, lookup) -> list[str]:
         )
     if losses:
         lines.append("**It does not** on: " + "; ".join(losses) + ".")
+    if open_:
+        lines.append(
+            "Not decided (a gap closed is n/a: runs missing, or no gap): " + ", ".join(open_) + "."
+        )
     return lines
 
 
