@@ -17,19 +17,25 @@ from adaptlps.train.postprocess import panoptic_from_outputs
 __all__ = ["predict_scan", "target_scan"]
 
 
-def target_scan(checkpoint: str | Path, shards_dir: str | Path, index: int) -> dict:
-    """Scan ``index`` of the run's target validation stores: range (m), mask, semantic."""
+def target_scan(checkpoint: str | Path, shards_dir: str | Path, index: int | None = None) -> dict:
+    """Scan ``index`` (None: the middle one) of the run's target validation stores.
+
+    Returns:
+        range_m, mask, semantic (H, W), the scan's index and n_scans of the stores.
+    """
     state = load_checkpoint(checkpoint)
     cfg = config_of(state, checkpoint)
     stats = DataStats.from_dict(state["data_stats"])
     space = label_space(cfg.label_space)
     shards = ShardSet(find_stores(cfg, shards_dir, "target", "val"), stats, space)
-    item = shards.load(index % len(shards))
+    index = len(shards) // 2 if index is None else index % len(shards)
+    item = shards.load(index)
     range_m = item["image"][0] * stats.std[0] + stats.mean[0]
     return {
         "range_m": np.where(item["mask"], range_m, 0.0),
         "mask": item["mask"],
         "semantic": item["semantic"],
+        "index": index,
         "n_scans": len(shards),
     }
 

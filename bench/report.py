@@ -178,19 +178,17 @@ def _figures(plan: Plan, runs_dir: Path, shards_dir: Path, fig_dir: Path, lookup
         names = {m: f"{pair.name}/{m}/s{seed}" for m in ("source-only", "gca", "udabp", "adaptlps")}
         if not all((runs_dir / n / "best.pt").exists() for n in names.values()):
             continue
-        pq = {m: tables._value(lookup(n, "target"), "PQ") for m, n in names.items()}
+        pq = {m: tables.value(lookup(n, "target"), "PQ") for m, n in names.items()}
         best = max(("gca", "udabp"), key=lambda m: -1.0 if math.isnan(pq[m]) else pq[m])
         ckpt = runs_dir / names["adaptlps"] / "best.pt"
-        n_scans = target_scan(ckpt, shards_dir, 0)["n_scans"]
-        scan = target_scan(ckpt, shards_dir, n_scans // 2)
+        scan = target_scan(ckpt, shards_dir)  # the middle scan
+        index = scan["index"]
         preds = {
             "No adaptation": predict_scan(
-                runs_dir / names["source-only"] / "best.pt", shards_dir, n_scans // 2
+                runs_dir / names["source-only"] / "best.pt", shards_dir, index
             ),
-            best.upper(): predict_scan(
-                runs_dir / names[best] / "best.pt", shards_dir, n_scans // 2
-            ),
-            "AdaptLPS": predict_scan(ckpt, shards_dir, n_scans // 2),
+            best.upper(): predict_scan(runs_dir / names[best] / "best.pt", shards_dir, index),
+            "AdaptLPS": predict_scan(ckpt, shards_dir, index),
         }
         path = figures.qualitative_panels(
             fig_dir / f"qualitative-{pair.name}.png",
@@ -200,7 +198,7 @@ def _figures(plan: Plan, runs_dir: Path, shards_dir: Path, fig_dir: Path, lookup
             preds,
             baseline=best.upper(),
             ours="AdaptLPS",
-            title=f"{pair.source} -> {pair.target}, target validation scan {n_scans // 2}; "
+            title=f"{pair.source} -> {pair.target}, target validation scan {index}; "
             f"{best.upper()} is the best baseline on this pair",
         )
         out.append(f"![qualitative {pair.name}]({path.parent.name}/{path.name})")

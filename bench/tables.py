@@ -22,11 +22,13 @@ __all__ = [
     "PANOPTIC",
     "file_lookup",
     "gap_closed",
+    "gap_summary",
     "mean_std",
     "table1",
     "table2",
     "table3",
     "table4",
+    "value",
 ]
 
 Lookup = Callable[[str, str], dict | None]
@@ -54,7 +56,8 @@ def file_lookup(runs_dir: Path) -> Lookup:
     return lookup
 
 
-def _value(metrics: dict | None, key: str) -> float:
+def value(metrics: dict | None, key: str) -> float:
+    """One metric of an evaluation (NaN when the evaluation or the value is missing)."""
     if metrics is None:
         return math.nan
     v = metrics.get(key)
@@ -101,7 +104,7 @@ def table1(plan: Plan, lookup: Lookup) -> str:
         source = run.tags[1]
         for ev in run.evals:
             kind = "in-domain" if ev.dataset == source else "cross-domain"
-            rows.append([source, ev.dataset, kind, fmt([_value(lookup(run.name, ev.name), "PQ")])])
+            rows.append([source, ev.dataset, kind, fmt([value(lookup(run.name, ev.name), "PQ")])])
     return _table(["Source", "Target", "", "PQ"], rows)
 
 
@@ -110,13 +113,21 @@ def _seeds(plan: Plan, pair: str, method: str) -> list[str]:
 
 
 def _metric_values(lookup: Lookup, runs: Sequence[str], ev: str, key: str) -> list[float]:
-    return [_value(lookup(r, ev), key) for r in runs]
+    return [value(lookup(r, ev), key) for r in runs]
+
+
+def _mean_pq(lookup: Lookup, runs: Sequence[str], ev: str = "target") -> float:
+    return mean_std(_metric_values(lookup, runs, ev, "PQ"))[0]
+
+
+def _oracle_runs(plan: Plan, target: str) -> list[str]:
+    return [r.name for r in plan.tagged("oracle", target)]
 
 
 def table2(plan: Plan, lookup: Lookup, pair: str) -> str:
     """Table II for one pair: every method's panoptic metrics, the oracle and the gap closed."""
     target = next(p.target for p in plan.config.pairs if p.name == pair)
-    oracle = [r.name for r in plan.tagged("oracle", target)]
+    oracle = _oracle_runs(plan, target)
     so = _seeds(plan, pair, "source-only")
     entries = [
         ("No adaptation", so, "target"),
@@ -127,13 +138,11 @@ def table2(plan: Plan, lookup: Lookup, pair: str) -> str:
         ("AdaptLPS without PDC-Lite", _seeds(plan, pair, "adaptlps"), "target-no-calibration"),
         ("Target oracle", oracle, "target"),
     ]
-    base = mean_std(_metric_values(lookup, so, "target", "PQ"))[0]
-    top = mean_std(_metric_values(lookup, oracle, "target", "PQ"))[0]
+    base, top = _mean_pq(lookup, so), _mean_pq(lookup, oracle)
     rows = []
     for label, runs, ev in entries:
         cells = [label] + [fmt(_metric_values(lookup, runs, ev, k)) for k in PANOPTIC]
-        pq = mean_std(_metric_values(lookup, runs, ev, "PQ"))[0]
-        closed = gap_closed(pq, base, top)
+        closed = gap_closed(_mean_pq(lookup, runs, ev), base, top)
         no_gap = label.startswith(("No adaptation", "Target oracle"))
         cells.append("" if no_gap else ("n/a" if math.isnan(closed) else f"{100 * closed:.0f}%"))
         rows.append(cells)
@@ -145,17 +154,10 @@ def gap_summary(plan: Plan, lookup: Lookup) -> dict[str, dict[str, float]]:
     """Pair -> method -> gap closed (PQ means), for the verdict and its figure."""
     out = {}
     for pair in plan.config.pairs:
-        oracle = [r.name for r in plan.tagged("oracle", pair.target)]
-        base = mean_std(
-            _metric_values(lookup, _seeds(plan, pair.name, "source-only"), "target", "PQ")
-        )[0]
-        top = mean_std(_metric_values(lookup, oracle, "target", "PQ"))[0]
+        base = _mean_pq(lookup, _seeds(plan, pair.name, "source-only"))
+        top = _mean_pq(lookup, _oracle_runs(plan, pair.target))
         out[pair.name] = {
-            m: gap_closed(
-                mean_std(_metric_values(lookup, _seeds(plan, pair.name, m), "target", "PQ"))[0],
-                base,
-                top,
-            )
+            m: gap_closed(_mean_pq(lookup, _seeds(plan, pair.name, m)), base, top)
             for m in ("gca", "udabp", "adaptlps")
         }
     return out
@@ -169,8 +171,8 @@ def table3(plan: Plan, lookup: Lookup) -> str:
         m = lookup(run.name, "target")
         classes = (m or {}).get("classes", {})
         cells = [METHOD_NAMES[run.tags[1]]]
-        cells += [fmt([_value(classes.get(n), "IoU")]) for n in names]
-        cells.append(fmt([_value(m, "mIoU")]))
+        cells += [fmt([value(classes.get(n), "IoU")]) for n in names]
+        cells.append(fmt([value(m, "mIoU")]))
         rows.append(cells)
     return _table(["Method", *names, "mIoU"], rows)
 
