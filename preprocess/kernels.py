@@ -198,6 +198,37 @@ def idw(dist, index, values, n_source, eps, fallback):
 
 
 @numba.njit(cache=True, nogil=True)
+def bucket_by_cell(row, col, W, n_cells):
+    """Points grouped by pixel: a stable counting sort (what argsort + searchsorted give, O(N)).
+
+    Args:
+        row, col: (N,) integer pixel of each point.
+        W: image width (cell = row * W + col).
+        n_cells: H * W; points of cells outside [0, n_cells) are left out.
+
+    Returns:
+        order (M,) int64, the points cell by cell and in input order within a cell, and
+        cell_start (n_cells + 1,) int64, CSR offsets into ``order``.
+    """
+    n = row.shape[0]
+    cell_start = np.zeros(n_cells + 1, np.int64)
+    for i in range(n):
+        c = np.int64(row[i]) * W + np.int64(col[i])
+        if 0 <= c < n_cells:
+            cell_start[c + 1] += 1
+    for c in range(n_cells):
+        cell_start[c + 1] += cell_start[c]
+    fill = cell_start[:-1].copy()
+    order = np.empty(cell_start[n_cells], np.int64)
+    for i in range(n):
+        c = np.int64(row[i]) * W + np.int64(col[i])
+        if 0 <= c < n_cells:
+            order[fill[c]] = i
+            fill[c] += 1
+    return order, cell_start
+
+
+@numba.njit(cache=True, nogil=True)
 def image_knn_idw(
     q_row, q_col, q_xyz, cell_start, src_xyz, src_val, H, W, dr, dc, k, max_d, eps, fallback
 ):

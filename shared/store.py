@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 import zarr
+from zarr.codecs import ZstdCodec
 
 from adaptlps.shared.errors import DataError
 
@@ -51,6 +52,7 @@ SHARD_SCHEMA = "adaptlps.shards/1"
 CHANNELS = ("range", "x", "y", "z", "intensity")
 ROLES = ("virtual", "target", "source")
 TMP_MARK = ".tmp-"
+COMPRESSION_LEVEL = 1  # zstd
 
 
 # --- provenance ----------------------------------------------------------------------------------
@@ -208,7 +210,11 @@ def create_array(
     chunks: Sequence[int] | None = None,
     fill_value=0,
 ) -> zarr.Array:
-    """Create a compressed array with named dimensions (zstd through zarr's defaults)."""
+    """Create a compressed array with named dimensions.
+
+    Compression is zstd at level 1: the same size as zarr's default level (3) on range images
+    (448 against 443 KB per 32x1024 scan) at 70% of its write time (benchmarks/bench_store.py).
+    """
     if len(dims) != len(shape):
         raise ValueError(f"{name}: {len(dims)} dimension names for a {len(shape)}-d array")
     chunks = tuple(chunks) if chunks is not None else tuple(max(1, s) for s in shape)
@@ -220,6 +226,7 @@ def create_array(
         dtype=dtype,
         dimension_names=list(dims),
         fill_value=fill_value,
+        compressors=[ZstdCodec(level=COMPRESSION_LEVEL)],
     )
 
 
@@ -244,6 +251,10 @@ def write_array(
 class ShardWriter:
     """Writes range images into a shard group, scan by scan.
 
+    Scans are gathered in memory a block at a time (whole chunks, about ``BLOCK_SCANS`` scans)
+    and each block goes to zarr in one write per array: zarr costs about 1.5 ms per call beyond
+    the compression, four calls per scan when written one by one.
+
     Args:
         group: an (empty) group, usually the one ``atomic_store`` yields.
         n_scans: number of scans the store will hold.
@@ -251,6 +262,8 @@ class ShardWriter:
         scans_per_chunk: scans per zarr chunk.
         with_points: also store per-point pixels and labels (for evaluation on all points).
     """
+
+    BLOCK_SCANS = 16
 
     def __init__(
         self,
@@ -294,6 +307,12 @@ class ShardWriter:
         # write per scan would read, decompress and rewrite the whole chunk every time.
         self._frame = np.zeros(n_scans, np.int32)
         self._sequence = np.zeros(n_scans, np.int32)
+        # The block buffer: whole chunks, so that no chunk is written twice.
+        self._block = max(1, -(-self.BLOCK_SCANS // c)) * c
+        self._arrays = (self.range_image, self.mask, self.semantic, self.instance)
+        self._buffers = tuple(np.zeros((self._block, *a.shape[1:]), a.dtype) for a in self._arrays)
+        self._block_start = 0
+        self._in_block = np.zeros(self._block, bool)
 
     def write(
         self,
@@ -309,30 +328,48 @@ class ShardWriter:
         """Write scan ``i``.
 
         Args:
-            i: scan index in the store (write them in order when ``with_points``).
+            i: scan index in the store (write them in order when ``with_points``; otherwise any
+                order works, in order is fastest).
             image: (5, H, W) float32; mask: (H, W) bool; semantic (H, W) uint8 and
                 instance (H, W) uint32, or None (written as zeros).
             frame, sequence: frame index and index into attrs["sequences"].
             points: (row, col, range, semantic, instance) per original point.
         """
-        self.range_image[i] = image
-        self.mask[i] = mask
-        if semantic is not None:
-            self.semantic[i] = semantic
-        if instance is not None:
-            self.instance[i] = instance
-        self._frame[i] = frame
-        self._sequence[i] = sequence
-        self._written[i] = True
+        if not 0 <= i < len(self._written):
+            raise IndexError(f"scan {i} outside a store of {len(self._written)} scans")
         if self.with_points:
             if points is None:
                 raise ValueError("this shard store keeps per-point data: pass points=")
             if i != len(self._points):
                 raise ValueError("with points, scans must be written in order")
             self._points.append(points)
+        start = i - i % self._block
+        if start != self._block_start:
+            self._flush()
+            self._block_start = start
+        k = i - start
+        for buffer, value in zip(self._buffers, (image, mask, semantic, instance), strict=True):
+            buffer[k] = 0 if value is None else value
+        self._in_block[k] = True
+        self._frame[i] = frame
+        self._sequence[i] = sequence
+        self._written[i] = True
+
+    def _flush(self) -> None:
+        """Write the buffered scans of the current block, a run of consecutive scans at a time."""
+        held = self._in_block
+        if not held.any():
+            return
+        edges = np.flatnonzero(np.diff(np.r_[0, held.astype(np.int8), 0]))
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            s0 = self._block_start
+            for array, buffer in zip(self._arrays, self._buffers, strict=True):
+                array[s0 + a : s0 + b] = buffer[a:b]
+        held[:] = False
 
     def close(self) -> None:
-        """Check every scan was written; store the per-point arrays."""
+        """Write what is buffered; check every scan was written; store the per-point arrays."""
+        self._flush()
         if not self._written.all():
             missing = np.flatnonzero(~self._written)[:5].tolist()
             raise RuntimeError(f"shard store closed with unwritten scans {missing}")

@@ -80,9 +80,7 @@ def estimate_intensity(
     # Bucket the source points by their pixel (CSR: points sorted by cell).
     H, W = source_sensor.shape
     row, col, _ = source_sensor.project(source_points)
-    cell = row.astype(np.int64) * W + col.astype(np.int64)
-    order = np.argsort(cell, kind="stable")
-    start = np.searchsorted(cell[order], np.arange(H * W + 1)).astype(np.int64)
+    order, start = kernels.bucket_by_cell(row, col, W, H * W)
     q_row, q_col, _ = source_sensor.project(query)
     return kernels.image_knn_idw(
         q_row.astype(np.int64),

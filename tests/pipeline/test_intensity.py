@@ -43,3 +43,18 @@ def test_image_search_matches_the_kdtree():
     err = np.abs(exact - fast)
     assert np.median(err) < 1e-6  # the same neighbours for most queries
     assert np.percentile(err, 95) < 0.02
+
+
+def test_bucket_by_cell_is_a_stable_sort_by_pixel():
+    from adaptlps.preprocess import kernels
+
+    rng = np.random.default_rng(3)
+    H, W = 8, 32
+    row = rng.integers(-1, H, 5000).astype(np.int16)  # -1: a point outside the image
+    col = rng.integers(0, W, 5000).astype(np.int16)
+    order, start = kernels.bucket_by_cell(row, col, W, H * W)
+    cell = row.astype(np.int64) * W + col
+    inside = np.flatnonzero(cell >= 0)
+    expected = inside[np.argsort(cell[inside], kind="stable")]
+    np.testing.assert_array_equal(order, expected)
+    np.testing.assert_array_equal(start, np.searchsorted(cell[expected], np.arange(H * W + 1)))

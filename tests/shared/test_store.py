@@ -90,3 +90,28 @@ def test_data_errors_survive_pickling():
     err = pickle.loads(pickle.dumps(DataError("a/b.bin", "truncated")))
     assert isinstance(err, DataError) and str(err) == "a/b.bin: truncated"
     assert err.where == "a/b.bin"
+
+
+@pytest.mark.parametrize("order", ["in order", "shuffled"])
+def test_shard_writer_blocks_hold_every_scan_whatever_the_order(tmp_path, order):
+    # 37 scans in chunks of 3: blocks of 18 scans, the last one partial; a shuffled order
+    # flushes part blocks and comes back to chunks already written.
+    n, H, W = 37, 4, 8
+    rng = np.random.default_rng(0)
+    images = rng.random((n, 5, H, W), dtype=np.float32)
+    sem = rng.integers(0, 20, (n, H, W), dtype=np.uint8)
+    inst = rng.integers(0, 9, (n, H, W)).astype(np.uint32)
+    indices = np.arange(n) if order == "in order" else rng.permutation(n)
+    path = tmp_path / "s.zarr"
+    with atomic_store(path, _attrs(role="virtual")) as g:
+        w = ShardWriter(g, n, H, W, scans_per_chunk=3)
+        for i in indices:
+            w.write(int(i), images[i], images[i, 0] > 0.5, sem[i], None if i % 5 else inst[i], i)
+        w.close()
+    g, _ = open_shards(path)
+    np.testing.assert_array_equal(g["range_image"][:], images)
+    np.testing.assert_array_equal(g["mask"][:], images[:, 0] > 0.5)
+    np.testing.assert_array_equal(g["semantic"][:], sem)
+    expected = np.where((np.arange(n) % 5 == 0)[:, None, None], inst, 0)
+    np.testing.assert_array_equal(g["instance"][:], expected)
+    np.testing.assert_array_equal(g["frame"][:], np.arange(n))
