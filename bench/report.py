@@ -67,6 +67,14 @@ def _store_sizes(shards_dir: Path, plan: Plan) -> list[str]:
     return lines
 
 
+def _store_commits(shards_dir: Path) -> list[str]:
+    # The commits that wrote the shard stores (their provenance attrs), short form.
+    from adaptlps.shared.store import find_shards
+
+    shas = {s.attrs.get("provenance", {}).get("git_sha") for s in find_shards(shards_dir)}
+    return sorted((sha or "unknown")[:10] for sha in shas)
+
+
 def _step_times(plan: Plan, runs_dir: Path) -> dict[str, float]:
     # Mean seconds per training step (steps alone, no evaluation) per method, main pair.
     out = {}
@@ -292,6 +300,14 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
         "`nuscenes`, urban Pandar64 `pandaset`); labelled target scans are used for evaluation "
         "and for the oracle only.",
     ]
+    from adaptlps.shared.store import git_sha
+
+    commits = _store_commits(shards_dir) if shards_dir.is_dir() else []
+    L.append(
+        f"- **Code:** this report was written at commit {(git_sha() or 'unknown')[:10]}"
+        + (f"; the shard stores were written at {', '.join(commits)}." if commits else ".")
+        + " A later commit may give other numbers: `make benchmark` reruns what changed."
+    )
     sizes = _store_sizes(shards_dir, plan)
     if sizes:
         L += [

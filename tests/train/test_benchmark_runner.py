@@ -65,6 +65,8 @@ def test_source_only_adaptlps_and_oracle_runs_make_table_2(tmp_path, write_store
     }
     report = write_report(plan, shards, with_figures=False).read_text()
     table2 = report.split("## Table II")[1].split("\n## ")[0]
+    code = next(line for line in report.splitlines() if line.startswith("- **Code:**"))
+    assert "shard stores were written at" in code  # the commits that wrote them, from attrs
     rows = {line.split(" | ")[0].strip("| "): line for line in table2.splitlines() if "|" in line}
     metrics = {k: v.rsplit("|", 2)[0] for k, v in rows.items()}  # the gap closed may be n/a
     assert "n/a" not in metrics["AdaptLPS"] and "n/a" not in metrics["Target oracle"]
