@@ -27,7 +27,13 @@ from pathlib import Path
 
 import zarr
 
-from adaptlps.shared.store import TMP_MARK, atomic_store, is_complete, open_store, to_jsonable
+from adaptlps.shared.store import (
+    TMP_MARK,
+    atomic_store,
+    open_store,
+    read_attrs,
+    to_jsonable,
+)
 
 KEY_ATTR = "key"
 
@@ -86,9 +92,10 @@ class StageSpec:
 
 def cached_key(path: str | os.PathLike) -> str | None:
     """The key of the complete group at ``path``, or None (missing or incomplete)."""
-    if not is_complete(path):
+    attrs = read_attrs(path)
+    if not attrs or not attrs.get("complete", False):
         return None
-    return zarr.open_group(str(path), mode="r").attrs.get(KEY_ATTR)
+    return attrs.get(KEY_ATTR)
 
 
 @dataclass(frozen=True)

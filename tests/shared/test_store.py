@@ -115,3 +115,15 @@ def test_shard_writer_blocks_hold_every_scan_whatever_the_order(tmp_path, order)
     expected = np.where((np.arange(n) % 5 == 0)[:, None, None], inst, 0)
     np.testing.assert_array_equal(g["instance"][:], expected)
     np.testing.assert_array_equal(g["frame"][:], np.arange(n))
+
+
+def test_completeness_is_read_from_the_group_metadata(tmp_path):
+    path = tmp_path / "a.zarr"
+    _write(path)
+    assert is_complete(path)
+    assert not is_complete(path / "range_image")  # an array, not a group
+    (tmp_path / "junk.zarr").mkdir()
+    (tmp_path / "junk.zarr" / "zarr.json").write_text("{not json")
+    assert not is_complete(tmp_path / "junk.zarr")
+    with pytest.raises(DataError, match="incomplete"):
+        open_store(tmp_path / "junk.zarr")
