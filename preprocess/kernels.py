@@ -194,6 +194,43 @@ def idw(dist, index, values, n_source, eps, fallback):
     return out
 
 
+# --- mesh triangles ------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _distance(points, i, j):
+    dx = points[i, 0] - points[j, 0]
+    dy = points[i, 1] - points[j, 1]
+    dz = points[i, 2] - points[j, 2]
+    return np.sqrt(dx * dx + dy * dy + dz * dz)
+
+
+@numba.njit(cache=True, nogil=True)
+def keep_triangles(points, r, tri, gap_m, gap_ratio, edge_m, edge_per_m):
+    """(T,) bool: triangles that bridge no depth gap and have no over-long edge.
+
+    A triangle is dropped when its vertex ranges ``r`` differ by more than
+    ``max(gap_m, gap_ratio * rmin)`` or an edge is longer than ``edge_m + edge_per_m * rmin``
+    (``rmin``: its nearest vertex's range).
+    """
+    T = tri.shape[0]
+    keep = np.empty(T, np.bool_)
+    for t in range(T):
+        a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
+        rmin = min(r[a], r[b], r[c])
+        rmax = max(r[a], r[b], r[c])
+        ok = rmax - rmin <= max(gap_m, gap_ratio * rmin)
+        if ok:
+            limit = edge_m + edge_per_m * rmin
+            ok = (
+                _distance(points, a, b) <= limit
+                and _distance(points, b, c) <= limit
+                and _distance(points, c, a) <= limit
+            )
+        keep[t] = ok
+    return keep
+
+
 # --- k nearest neighbours through a range image -------------------------------------------------
 
 

@@ -17,6 +17,7 @@ import numpy as np
 import zarr
 from scipy.spatial import Delaunay, QhullError
 
+from adaptlps.preprocess import kernels
 from adaptlps.preprocess.cache import StageOutput, StageSpec, cached_stage
 from adaptlps.preprocess.config import MeshConfig
 from adaptlps.preprocess.stages.common import (
@@ -92,23 +93,19 @@ def _triangulate(points: np.ndarray) -> np.ndarray:
 
 
 def _keep_triangles(points: np.ndarray, tri: np.ndarray, cfg: MeshConfig) -> np.ndarray:
-    """(T,) bool: triangles that do not bridge a depth gap (vectorised over triangles)."""
+    """(T,) bool: triangles that do not bridge a depth gap (a numba loop over triangles)."""
     if len(tri) == 0:
         return np.zeros(0, bool)
-    r = np.linalg.norm(points, axis=1)[tri]  # (T, 3)
-    rmin = r.min(axis=1)
-    gap_ok = r.max(axis=1) - rmin <= np.maximum(cfg.depth_gap_m, cfg.depth_gap_ratio * rmin)
-    c = points[tri]  # (T, 3, 3)
-    edges = np.stack(
-        [
-            np.linalg.norm(c[:, 0] - c[:, 1], axis=1),
-            np.linalg.norm(c[:, 1] - c[:, 2], axis=1),
-            np.linalg.norm(c[:, 2] - c[:, 0], axis=1),
-        ],
-        axis=1,
+    points = np.ascontiguousarray(points, np.float64)
+    return kernels.keep_triangles(
+        points,
+        np.linalg.norm(points, axis=1),
+        np.ascontiguousarray(tri, np.int32),
+        cfg.depth_gap_m,
+        cfg.depth_gap_ratio,
+        cfg.max_edge_m,
+        cfg.max_edge_per_m,
     )
-    edge_ok = edges.max(axis=1) <= cfg.max_edge_m + cfg.max_edge_per_m * rmin
-    return gap_ok & edge_ok
 
 
 def densify(vertices, triangles, vertex_intensity, per_m2: float, seed: int):
