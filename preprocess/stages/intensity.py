@@ -148,7 +148,7 @@ def _compute_part(job: Job, start: int, stop: int):
                 p.astype(np.float32), src, src_int, fallback, cfg, job.dataset.sensor
             )
             frames.append(scan.frame)
-        write_array(group, "intensity", out, ("scan", "row", "col"), (1, H, W))
+        write_array(group, "intensity", out, ("scan", "row", "col"))  # a chunk per part
         write_array(group, "frame", np.array(frames, np.int32), ("scan",))
         return None
 

@@ -515,8 +515,10 @@ def _compute_part(job: Job, start: int, stop: int):
             out["instance"][k] = vs.instance
             out["surface_intensity"][k] = vs.surface_intensity
             out["hit_kind"][k] = vs.hit_kind
+        # One zarr chunk per part: its readers take whole parts (ChunkReader), and a chunk per
+        # scan costs three times the CPU to write (~1 ms of zarr overhead per chunk).
         for name, data in out.items():
-            write_array(group, name, data, ("scan", "row", "col"), (1, H, W))
+            write_array(group, name, data, ("scan", "row", "col"))
         T_sv = np.linalg.inv(T_world_source[start:stop]) @ T_world_virtual[start:stop]
         write_array(group, "T_world_virtual", T_world_virtual[start:stop], ("scan", "i", "j"))
         write_array(group, "T_source_virtual", T_sv, ("scan", "i", "j"))
