@@ -274,9 +274,11 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
     report = cfg.report
     fig_dir = report.parent / (report.stem + "-figures")
     fig_dir.mkdir(parents=True, exist_ok=True)
-    total = timings.get("benchmark", {}).get("seconds")
-    if total is None:
-        total = sum(v.get("seconds", 0) for v in timings.values())
+    # The steps' own wall times, summed: what the benchmark costs, however often it was resumed
+    # (a step done by an earlier session keeps that session's time).
+    total = sum(v.get("seconds", 0) for k, v in timings.items() if k != "benchmark")
+    sessions = int(timings.get("benchmark", {}).get("sessions", 1))
+    resumed = f"; run in {sessions} sessions (resumed)" if sessions > 1 else ""
     train = dict(cfg.train)
     L = [
         f"# AdaptLPS benchmark on synthetic domain pairs{' (quick)' if cfg.quick else ''}",
@@ -287,8 +289,8 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
         f"wrote under `{runs_dir.name}/`.",
         "",
         f"- **Machine:** {_machine()}.",
-        f"- **Run time:** {total / 60:.1f} min in all (data, preprocessing, "
-        f"{len(plan.runs)} training runs and their evaluations, measurements).",
+        f"- **Run time:** {total / 60:.1f} min, the sum of its steps (data, preprocessing, "
+        f"{len(plan.runs)} training runs and their evaluations, measurements){resumed}.",
         f"- **Seeds:** {list(cfg.seeds)} on {cfg.main_pair.name}; seed {cfg.seeds[0]} elsewhere.",
         f"- **Scale:** {cfg.source_steps} steps for models trained from scratch, "
         f"{cfg.adapt_steps} steps of fine-tuning for the adapting methods (from the source-only "

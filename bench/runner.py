@@ -70,7 +70,10 @@ class Runner:
     def _say(self, message: str) -> None:
         self.log(f"[{time.perf_counter() - self.t0:7.0f} s] {message}")
 
-    def _timed(self, key: str, seconds: float, **extra) -> None:
+    def _timed(self, key: str, seconds: float, cached: bool = False, **extra) -> None:
+        """Record a step's wall time (a cached step keeps what the run that did it measured)."""
+        if cached and key in self.timings:
+            return
         self.timings[key] = {"seconds": round(seconds, 2), **extra}
         tmp = self.timings_path.with_suffix(".tmp")
         tmp.write_text(json.dumps(self.timings, indent=2))
@@ -119,7 +122,13 @@ class Runner:
         tmp = self.runs_dir / "failed.json.tmp"
         tmp.write_text(json.dumps(failed, indent=2))
         os.replace(tmp, self.runs_dir / "failed.json")
-        self._timed("benchmark", time.perf_counter() - self.t0)
+        # A resumed run adds its time to the sessions before it.
+        before = self.timings.get("benchmark", {})
+        self._timed(
+            "benchmark",
+            before.get("seconds", 0.0) + time.perf_counter() - self.t0,
+            sessions=before.get("sessions", 1 if before else 0) + 1,
+        )
         return failed
 
     def data(self) -> None:
@@ -127,8 +136,16 @@ class Runner:
         self._say("synthetic worlds (scripts/demo-data.sh)")
         env = dict(os.environ, BIN=str(self.bin))
         t = time.perf_counter()
-        subprocess.run(["bash", "scripts/demo-data.sh"], cwd=self.root, env=env, check=True)
-        self._timed("data", time.perf_counter() - t)
+        out = subprocess.run(
+            ["bash", "scripts/demo-data.sh"],
+            cwd=self.root,
+            env=env,
+            check=True,
+            stdout=subprocess.PIPE,
+            text=True,
+        ).stdout
+        self.log(out.rstrip())
+        self._timed("data", time.perf_counter() - t, cached="wrote" not in out)
 
     def preprocess(self) -> None:
         """Virtual, target and source shards of every pair (the stage cache makes reruns free)."""
@@ -150,6 +167,7 @@ class Runner:
             self._timed(
                 f"preprocess/{pair.name}",
                 seconds,
+                cached=not any(report.computed.values()),
                 computed=dict(report.computed),
                 stage_seconds=stage_s,
             )

@@ -123,3 +123,17 @@ def test_a_failed_run_is_recorded_and_the_runs_built_on_it_skipped(tmp_path, wri
     assert json.loads((plan.config.runs_dir / "failed.json").read_text()) == failed
     report = write_report(plan, shards, with_figures=False).read_text()
     assert "**4 run(s) failed**" in report and "`synth/source-only/s0`: boom" in report
+
+
+def test_a_resumed_run_keeps_the_timings_of_steps_it_found_done(tmp_path, write_store):
+    plan, shards = _tiny_plan(tmp_path, write_store)
+    runner = Runner(plan, Path.cwd(), log=lambda _: None, shards=shards)
+    runner._timed("preprocess/synth", 12.0, computed={"raycast": 4})
+    runner._timed("train/synth/source-only/s0", 30.0)
+    rerun = Runner(plan, Path.cwd(), log=lambda _: None, shards=shards)  # reads timings.json
+    rerun._timed("preprocess/synth", 0.1, cached=True, computed={"raycast": 0})
+    assert rerun.timings["preprocess/synth"]["seconds"] == 12.0
+    rerun._timed("preprocess/synth", 9.0, computed={"raycast": 4})  # recomputed: measured again
+    assert rerun.timings["preprocess/synth"]["seconds"] == 9.0
+    report = write_report(plan, shards, with_figures=False).read_text()
+    assert "**Run time:** 0.7 min, the sum of its steps" in report  # 9 s + 30 s
