@@ -118,7 +118,8 @@ def _virtual_rates(plan: Plan, timings: dict, shards_dir: Path) -> list[str]:
     if not lines:
         return []
     return [
-        "| pair | virtual scans (all variants) | wall time | scans/s | stages (CPU, all workers) |",
+        "| pair | virtual scans (all variants) | wall time | scans/s "
+        "| stage spans (wall, first task to last; stages overlap) |",
         "|---|---:|---:|---:|---|",
         *lines,
     ]
@@ -391,7 +392,7 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
     L += ["", "## Timings", ""]
     rates = _virtual_rates(plan, timings, shards_dir)
     if rates:
-        L += ["Preprocessing (a cached rerun reads 'cached'):", "", *rates, ""]
+        L += ["Preprocessing, as measured by the session that computed it:", "", *rates, ""]
     cal = _calibration_times(runs_dir, timings)
     if cal:
         L += [f"PDC against PDC-Lite on {cfg.main_pair.name}'s AdaptLPS model:", "", *cal, ""]
