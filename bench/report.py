@@ -18,6 +18,7 @@ import numpy as np
 
 from adaptlps.bench import figures, tables
 from adaptlps.bench.plan import Plan
+from adaptlps.shared.errors import DataError
 from adaptlps.shared.labels import CHALLENGE16
 
 __all__ = ["write_report"]
@@ -73,6 +74,83 @@ def _store_commits(shards_dir: Path) -> list[str]:
 
     shas = {s.attrs.get("provenance", {}).get("git_sha") for s in find_shards(shards_dir)}
     return sorted((sha or "unknown")[:10] for sha in shas)
+
+
+def input_statistics(path: Path, max_scans: int = 20) -> dict[str, float] | None:
+    """Share of pixels with a return and mean range, z and intensity over them, of a store.
+
+    Evenly spaced scans (at most ``max_scans``); None when the store is missing.
+    """
+    from adaptlps.shared.store import open_shards
+
+    try:
+        group, info = open_shards(path)
+    except DataError:
+        return None
+    picks = np.unique(np.linspace(0, info.n_scans - 1, min(max_scans, info.n_scans)).astype(int))
+    mask = group["mask"].get_orthogonal_selection((picks, slice(None), slice(None)))
+    image = group["range_image"].get_orthogonal_selection((picks,) + (slice(None),) * 3)
+    hits = [image[:, c][mask] for c in (0, 3, 4)]  # range, z, intensity
+    return {
+        "returns": float(mask.mean()),
+        "range_m": float(hits[0].mean()) if mask.any() else math.nan,
+        "z_m": float(hits[1].mean()) if mask.any() else math.nan,
+        "intensity": float(hits[2].mean()) if mask.any() else math.nan,
+    }
+
+
+def _names(pairs: list[str]) -> str:
+    return ", ".join(pairs) if pairs else "none"
+
+
+def _pdc_lite_section(plan: Plan, lookup, shards_dir: Path) -> list[str]:
+    # What PDC-Lite does per pair, beside how far the target's inputs sit from the virtual scans'
+    # (the first batch norm sees exactly these channels).
+    effect = tables.pdc_lite_effect(plan, lookup)
+    rows = []
+    for pair in plan.config.pairs:
+        virtual = input_statistics(shards_dir / pair.name / "virtual-train.zarr")
+        target = input_statistics(shards_dir / pair.target / "target-val.zarr")
+        if virtual is None or target is None:
+            continue
+        e = effect[pair.name]
+        cells = [
+            f"{100 * virtual['returns']:.0f}% / {100 * target['returns']:.0f}%",
+            f"{virtual['range_m']:.1f} / {target['range_m']:.1f}",
+            f"{virtual['z_m']:.2f} / {target['z_m']:.2f}",
+            f"{virtual['intensity']:.3f} / {target['intensity']:.3f}",
+        ]
+        for without, with_ in (e["no adaptation"], e["adaptlps"]):
+            cells.append(
+                "n/a"
+                if math.isnan(without) or math.isnan(with_)
+                else f"{100 * without:.1f} -> {100 * with_:.1f}"
+            )
+        rows.append(f"| {pair.name} | " + " | ".join(cells) + " |")
+    if not rows:
+        return []
+    helps_both = [p for p, e in effect.items() if all(w > wo for wo, w in e.values())]
+    hurts_ours = [p for p, e in effect.items() if e["adaptlps"][1] < e["adaptlps"][0]]
+    return [
+        "## PDC-Lite and the input statistics",
+        "",
+        "PDC-Lite replaces the first batch norm's source statistics with the target's. The "
+        "table sets its effect on PQ beside the inputs that layer sees: virtual training scans "
+        "against real target validation scans (20 scans each; means over pixels with a return).",
+        "",
+        "| pair | returns | range (m) | z (m) | intensity | PQ no adaptation: without -> with "
+        "PDC-Lite | PQ AdaptLPS: without -> with PDC-Lite |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+        *rows,
+        "",
+        f"PDC-Lite raises PQ for both models on: {_names(helps_both)}; it lowers AdaptLPS's "
+        f"PQ on: {_names(hurts_ours)}. It is meant to remove a sensor gap in these statistics; "
+        "here they differ by scene as well (the kitti-style world is suburban, the others "
+        "urban), and the cause of the drops is not isolated. PQ counts a segment only above "
+        "0.5 IoU, so a drop to 0 means no segment matched, not that nothing was recognised "
+        "(compare mIoU in Table II).",
+        "",
+    ]
 
 
 def _step_times(plan: Plan, runs_dir: Path) -> dict[str, float]:
@@ -414,6 +492,7 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
             "```",
             "",
         ]
+    L += _pdc_lite_section(plan, lookup, shards_dir)
     if with_figures:
         L += [
             "## Figures",

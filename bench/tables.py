@@ -150,6 +150,21 @@ def table2(plan: Plan, lookup: Lookup, pair: str) -> str:
     return _table(header, rows)
 
 
+def pdc_lite_effect(plan: Plan, lookup: Lookup) -> dict[str, dict[str, tuple[float, float]]]:
+    """Pair -> {"no adaptation", "adaptlps"} -> (PQ without, PQ with PDC-Lite), seed means."""
+    out = {}
+    for pair in plan.config.pairs:
+        so, ours = _seeds(plan, pair.name, "source-only"), _seeds(plan, pair.name, "adaptlps")
+        out[pair.name] = {
+            "no adaptation": (_mean_pq(lookup, so), _mean_pq(lookup, so, "target-pdc-lite")),
+            "adaptlps": (
+                _mean_pq(lookup, ours, "target-no-calibration"),
+                _mean_pq(lookup, ours, "target"),
+            ),
+        }
+    return out
+
+
 def gap_summary(plan: Plan, lookup: Lookup) -> dict[str, dict[str, float]]:
     """Pair -> method -> gap closed (PQ means), for the verdict and its figure."""
     out = {}

@@ -143,3 +143,21 @@ def test_fine_tuning_runs_get_the_adapt_settings(full):
     for run in full.runs:
         tuned = bool(run.init_from)
         assert (run.settings.get("optimizer") == "adam") == tuned, run.name
+
+
+def test_pdc_lite_effect_and_its_section(full, tmp_path):
+    from adaptlps.bench.report import _pdc_lite_section
+
+    def lookup(run, ev):
+        # PDC-Lite helps every no-adaptation model and hurts every AdaptLPS model.
+        pq = {"target": 0.10, "target-pdc-lite": 0.20, "target-no-calibration": 0.40}
+        if ev not in pq or not run.startswith(("kitti-to", "nuscenes-to")):
+            return None
+        if "/adaptlps/" in run and ev == "target":
+            return {"PQ": 0.30}
+        return {"PQ": pq[ev]}
+
+    effect = tables.pdc_lite_effect(full, lookup)
+    assert effect["kitti-to-nuscenes"]["no adaptation"] == pytest.approx((0.10, 0.20))
+    assert effect["kitti-to-nuscenes"]["adaptlps"] == pytest.approx((0.40, 0.30))
+    assert _pdc_lite_section(full, lookup, tmp_path) == []  # no stores: no section

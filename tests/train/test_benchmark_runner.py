@@ -137,3 +137,20 @@ def test_a_resumed_run_keeps_the_timings_of_steps_it_found_done(tmp_path, write_
     assert rerun.timings["preprocess/synth"]["seconds"] == 9.0
     report = write_report(plan, shards, with_figures=False).read_text()
     assert "**Run time:** 0.7 min, the sum of its steps" in report  # 9 s + 30 s
+
+
+def test_input_statistics_of_a_store(tmp_path, write_store):
+    import numpy as np
+    import zarr
+
+    from adaptlps.bench.report import input_statistics
+
+    path = write_store(tmp_path / "t.zarr", "target", "val", 6, seed=0)
+    stats = input_statistics(path, max_scans=3)
+    g = zarr.open_group(str(path), mode="r")
+    mask, image = g["mask"][[0, 2, 5]], g["range_image"][[0, 2, 5]]
+    assert stats["returns"] == pytest.approx(mask.mean())
+    assert stats["z_m"] == pytest.approx(float(image[:, 3][mask].mean()), rel=1e-5)
+    assert stats["intensity"] == pytest.approx(float(image[:, 4][mask].mean()), rel=1e-5)
+    assert input_statistics(tmp_path / "missing.zarr") is None
+    assert np.isfinite(stats["range_m"])
