@@ -453,7 +453,7 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
         ]
     fidelity = _read_json(runs_dir / "extra" / "fidelity.json")
     if fidelity:
-        from adaptlps.preprocess.fidelity import format_table
+        from adaptlps.preprocess.fidelity import format_fov_line, format_table
 
         L += [
             "",
@@ -467,6 +467,20 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
             format_table({"virtual": fidelity["virtual"], "naive": fidelity["naive"]}),
             "```",
         ]
+        if "hit_iou_in_source_fov" in fidelity:
+            L += ["", format_fov_line(fidelity) + "."]
+        if "virtual_common" in fidelity:
+            L += [
+                "",
+                "On the pixels both return (naive re-projection returns only where source points "
+                "fall, the easier pixels):",
+                "",
+                "```",
+                format_table(
+                    {"virtual": fidelity["virtual_common"], "naive": fidelity["naive_common"]}
+                ),
+                "```",
+            ]
     L += ["", "## Timings", ""]
     rates = _virtual_rates(plan, timings, shards_dir)
     if rates:

@@ -82,6 +82,8 @@ class FidelityAccumulator:
     true_intensity: list = field(default_factory=list)
     n_scans: int = 0
     classes: np.ndarray | None = None
+    row_inter: np.ndarray | None = None
+    row_union: np.ndarray | None = None
 
     def add(self, pred: Image, truth: Image) -> None:
         """Add one scan pair."""
@@ -89,6 +91,11 @@ class FidelityAccumulator:
         both = pm & tm
         self.inter += int(both.sum())
         self.union += int((pm | tm).sum())
+        if self.row_inter is None:
+            self.row_inter = np.zeros(pm.shape[0], np.int64)
+            self.row_union = np.zeros(pm.shape[0], np.int64)
+        self.row_inter += both.sum(axis=1)
+        self.row_union += (pm | tm).sum(axis=1)
         self.errors.append(np.abs(pred.range_m[both] - truth.range_m[both]).astype(np.float32))
         # Pixels labelled on both sides: ignore (0) is "no label", not a wrong one (a source
         # dataset without a class, e.g. SemanticKITTI's trailers, maps it to ignore).
@@ -118,6 +125,13 @@ class FidelityAccumulator:
         self.pred_intensity.append(pred.intensity[pm].astype(np.float32))
         self.true_intensity.append(truth.intensity[tm].astype(np.float32))
         self.n_scans += 1
+
+    def hit_iou_of_rows(self, rows: np.ndarray) -> float:
+        """Hit-mask IoU over the image rows ``rows`` only (bool (H,) or indices)."""
+        if self.row_inter is None:
+            return float("nan")
+        union = int(self.row_union[rows].sum())
+        return int(self.row_inter[rows].sum()) / union if union else float("nan")
 
     def metrics(self) -> dict:
         """The metrics (see the module docstring)."""
@@ -273,6 +287,17 @@ def format_table(rows: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def format_fov_line(result: dict) -> str:
+    """One line: the hit-mask IoU on the target beams inside the source's vertical FOV."""
+    f = result["hit_iou_in_source_fov"]
+    lo, hi = result["source_fov_deg"]
+    return (
+        f"hit_iou on the {f['beams']} of {f['of_beams']} target beams within the source's "
+        f"vertical field of view ({lo:+.1f} to {hi:+.1f} deg): virtual {f['virtual']:.4f}, "
+        f"naive {f['naive']:.4f}"
+    )
+
+
 def evaluate_pair(
     pipeline,
     pair,
@@ -341,8 +366,20 @@ def evaluate_pair(
                 common = virtual.mask & naive.mask
                 acc_vc.add(_restrict(virtual, common), _restrict(truth, common))
                 acc_nc.add(_restrict(naive, common), _restrict(truth, common))
+    # The target's beams that the source sensor also covers: above its highest beam (or below
+    # its lowest) a virtual scan has only what the map saw from other poses.
+    lo, hi = min(src.sensor.elevations_deg), max(src.sensor.elevations_deg)
+    el = np.asarray(sensor.elevations_deg)
+    in_fov = (el >= lo) & (el <= hi)
     return {
         "classes": [n for n, c in zip(CHALLENGE16.names, classes, strict=True) if c],
+        "source_fov_deg": [float(lo), float(hi)],
+        "hit_iou_in_source_fov": {
+            "virtual": acc_v.hit_iou_of_rows(in_fov),
+            "naive": acc_n.hit_iou_of_rows(in_fov),
+            "beams": int(in_fov.sum()),
+            "of_beams": int(len(el)),
+        },
         "virtual": acc_v.metrics(),
         "naive": acc_n.metrics(),
         "virtual_common": acc_vc.metrics(),

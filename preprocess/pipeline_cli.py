@@ -219,6 +219,7 @@ def fidelity_cmd(cfg, scheduler, progress, src, tgt, pair_name, kind, max_scans,
         f"({result['virtual']['scans']} scans):"
     )
     click.echo(fidelity.format_table({"virtual": result["virtual"], "naive": result["naive"]}))
+    click.echo(fidelity.format_fov_line(result))
     click.echo("on the pixels both return (their common support; hit_iou is 1 by construction):")
     click.echo(
         fidelity.format_table(

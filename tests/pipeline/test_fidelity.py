@@ -34,6 +34,19 @@ def test_metrics_known_answer():
     assert m["semantic_agreement"] == 1.0
     assert m["instance_agreement"] == 1.0  # pred id 3 maps onto true id 7
     assert m["intensity_w1"] == pytest.approx(0.0)  # {0.1, 0.2, 0.3} on both sides
+    assert acc.hit_iou_of_rows(np.array([True])) == pytest.approx(2 / 4)
+
+    # Two rows: the first is the pair above, the second predicts the truth exactly.
+    def stack(top, bottom):
+        return F.Image(
+            *(np.r_[getattr(top, f), getattr(bottom, f)] for f in F.Image.__annotations__)
+        )
+
+    two = F.FidelityAccumulator()
+    two.add(stack(pred, truth), stack(truth, truth))
+    assert two.hit_iou_of_rows(np.array([False, True])) == pytest.approx(1.0)
+    assert two.hit_iou_of_rows(np.array([True, False])) == pytest.approx(2 / 4)
+    assert two.metrics()["hit_iou"] == pytest.approx(5 / 7)
     pred.intensity[0, 2] = 0.6
     acc = F.FidelityAccumulator()
     acc.add(pred, truth)
