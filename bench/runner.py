@@ -136,16 +136,17 @@ class Runner:
         self._say("synthetic worlds (scripts/demo-data.sh)")
         env = dict(os.environ, BIN=str(self.bin))
         t = time.perf_counter()
-        out = subprocess.run(
-            ["bash", "scripts/demo-data.sh"],
-            cwd=self.root,
-            env=env,
-            check=True,
-            stdout=subprocess.PIPE,
-            text=True,
-        ).stdout
-        self.log(out.rstrip())
-        self._timed("data", time.perf_counter() - t, cached="wrote" not in out)
+        cmd = ["bash", "scripts/demo-data.sh"]
+        wrote = False  # the script says "wrote" for each dataset it generated
+        with subprocess.Popen(
+            cmd, cwd=self.root, env=env, stdout=subprocess.PIPE, text=True
+        ) as proc:
+            for line in proc.stdout:
+                self.log(line.rstrip())
+                wrote = wrote or "wrote" in line
+        if proc.returncode:
+            raise subprocess.CalledProcessError(proc.returncode, cmd)
+        self._timed("data", time.perf_counter() - t, cached=not wrote)
 
     def preprocess(self) -> None:
         """Virtual, target and source shards of every pair (the stage cache makes reruns free)."""

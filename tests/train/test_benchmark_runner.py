@@ -154,3 +154,24 @@ def test_input_statistics_of_a_store(tmp_path, write_store):
     assert stats["intensity"] == pytest.approx(float(image[:, 4][mask].mean()), rel=1e-5)
     assert input_statistics(tmp_path / "missing.zarr") is None
     assert np.isfinite(stats["range_m"])
+
+
+def test_the_data_step_streams_the_script_and_keeps_the_first_timing(tmp_path, write_store):
+    import subprocess
+
+    plan, shards = _tiny_plan(tmp_path, write_store)
+    script = tmp_path / "root" / "scripts" / "demo-data.sh"
+    script.parent.mkdir(parents=True)
+    script.write_text('echo "demo-data: wrote data/demo/kitti"\nsleep 0.2\n')
+    lines = []
+    runner = Runner(plan, tmp_path / "root", log=lines.append, shards=shards)
+    runner.data()
+    assert "demo-data: wrote data/demo/kitti" in lines
+    first = runner.timings["data"]["seconds"]
+    assert first >= 0.2
+    script.write_text('echo "demo-data: data/demo/kitti is up to date"\n')
+    runner.data()  # nothing generated: the first run's time stays
+    assert runner.timings["data"]["seconds"] == first
+    script.write_text("exit 3\n")
+    with pytest.raises(subprocess.CalledProcessError):
+        runner.data()
