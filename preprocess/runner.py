@@ -41,6 +41,11 @@ from adaptlps.preprocess.stages.common import (
 from adaptlps.shared.errors import AdaptLPSError, ConfigError, DataError
 from adaptlps.shared.store import open_store
 
+# Longest run of consecutive raycast chunks in one task (25 scans each by default): enough to
+# share scenes along a stretch of trajectory, short enough that long sequences still spread
+# over every worker.
+RUN_CHUNKS = 8
+
 
 class SerialExecutor(Executor):
     """Runs each task at submission, in this process (``--workers 1``, tests, debugging)."""
@@ -158,6 +163,15 @@ class Pipeline:
         self.executor = executor or SerialExecutor()
         self.progress = progress
         self.report = Report()
+        self.task_of: dict[str, str] = {}  # chunk key -> the task that computes it
+
+    @property
+    def workers(self) -> int:
+        """Tasks the executor runs at once (a process pool's size; else ``[run] workers``)."""
+        n = getattr(self.executor, "_max_workers", None)
+        if n:
+            return int(n)
+        return 1 if isinstance(self.executor, SerialExecutor) else int(self.config.run.workers)
 
     # --- jobs -----------------------------------------------------------------------------------
 
@@ -242,7 +256,7 @@ class Pipeline:
         stages = list(dict.fromkeys(t.stage for t in tasks if not t.local))
         bars = {}
         for k, name in enumerate(stages):
-            total = sum(1 for t in tasks if t.stage == name and not t.local)
+            total = sum(t.units for t in tasks if t.stage == name and not t.local)
             self.report.computed[name] = self.report.computed.get(name, 0) + total
             bars[name] = tqdm(
                 total=total,
@@ -250,7 +264,7 @@ class Pipeline:
                 position=k,
                 leave=True,
                 disable=not self.progress,
-                unit="task",
+                unit="part",
             )
         first: dict[str, float] = {}
         last: dict[str, float] = {}
@@ -260,7 +274,7 @@ class Pipeline:
                 result.raise_()
             done.add(t.key)
             if not t.local:
-                bars[t.stage].update()
+                bars[t.stage].update(t.units)
                 last[t.stage] = time.perf_counter()
 
         try:
@@ -299,12 +313,24 @@ class Pipeline:
             )
 
     def _chunked(
-        self, name: str, jobs: Sequence[Job], spec_fn, chunk_fn, run_fn, deps=None
+        self,
+        name: str,
+        jobs: Sequence[Job],
+        spec_fn,
+        chunk_fn,
+        run_fn,
+        deps=None,
+        runs: tuple[Callable, int] | None = None,
     ) -> list[Task]:
         """Chunk tasks of the jobs whose stage output is not current, and their assembly.
 
         Task keys: ``name:dataset/sequence:start`` for chunks, ``name:dataset/sequence`` for
         the assembled stage. ``deps(job, start)`` gives a chunk's dependencies.
+
+        ``runs = (runs_fn, per_job)`` makes tasks of consecutive chunks instead: each job's
+        missing chunks in at most ``per_job`` contiguous runs (and at most ``RUN_CHUNKS``
+        chunks each), ``runs_fn(job, ((start, stop), ...))``; a run's key is its first chunk's,
+        and ``self.task_of`` maps every chunk key to the key of the task that computes it.
         """
         tasks = []
         skipped = 0
@@ -314,19 +340,21 @@ class Pipeline:
                 skipped += 1
                 continue
             seq = f"{name}:{j.dataset.name}/{j.sequence}"
+            missing = [(a, b) for a, b in j.chunks() if not part_spec(spec, a, b).is_current()]
+            if runs is None:
+                groups = [[c] for c in missing]
+            else:
+                groups = _contiguous(missing, max(runs[1], -(-len(missing) // RUN_CHUNKS)))
             parts = []
-            for a, b in j.chunks():
-                if not part_spec(spec, a, b).is_current():
-                    tasks.append(
-                        Task(
-                            f"{seq}:{a}",
-                            name,
-                            chunk_fn,
-                            (j, a, b),
-                            tuple(deps(j, a) if deps else ()),
-                        )
-                    )
-                    parts.append(f"{seq}:{a}")
+            for group in groups:
+                key = f"{seq}:{group[0][0]}"
+                fn, args = (
+                    (chunk_fn, (j, *group[0])) if runs is None else (runs[0], (j, tuple(group)))
+                )
+                task_deps = {d for a, _ in group for d in (deps(j, a) if deps else ())}
+                tasks.append(Task(key, name, fn, args, tuple(sorted(task_deps)), units=len(group)))
+                parts.append(key)
+                self.task_of.update({f"{seq}:{a}": key for a, _ in group})
             tasks.append(Task(seq, name, run_fn, (j,), tuple(parts), local=True))
         self.report.skipped[name] = self.report.skipped.get(name, 0) + skipped
         self.report.computed.setdefault(name, 0)
@@ -378,8 +406,12 @@ class Pipeline:
                 return (f"map:{src.name}/{j.sequence}", f"mesh:{src.name}/{j.sequence}")
 
             def int_deps(j, a, ray=ray):
-                return (f"{ray}:{src.name}/{j.sequence}:{a}", f"mesh:{src.name}/{j.sequence}")
+                chunk = f"{ray}:{src.name}/{j.sequence}:{a}"
+                return (self.task_of.get(chunk, chunk), f"mesh:{src.name}/{j.sequence}")
 
+            # Raycast in runs of consecutive chunks, so that a worker reuses its scenes; as many
+            # runs per sequence as it takes to keep every worker busy.
+            per_job = -(-self.workers // max(len(jobs) * len(targets), 1))
             ray_tasks = self._chunked(
                 ray,
                 jobs,
@@ -387,6 +419,7 @@ class Pipeline:
                 raycast.run_raycast_chunk,
                 raycast.run_raycast,
                 ray_deps,
+                runs=(raycast.run_raycast_chunks, per_job),
             )
             int_tasks = self._chunked(
                 inten,
@@ -503,6 +536,7 @@ class Task:
             as done: its output was already cached).
         stage: the stage it belongs to (progress bar, report).
         local: run in this process (assembling a stage from its parts), not on the executor.
+        units: the chunks it computes (progress and the report count chunks, not tasks).
     """
 
     key: str
@@ -511,6 +545,19 @@ class Task:
     args: tuple
     deps: tuple = ()
     local: bool = False
+    units: int = 1
+
+
+def _contiguous(items: list, n: int) -> list[list]:
+    """``items`` in ``n`` (or fewer, when shorter) contiguous groups, sizes differing by <= 1."""
+    n = max(1, min(n, len(items)))
+    size, extra = divmod(len(items), n)
+    out, i = [], 0
+    for g in range(n):
+        k = size + (g < extra)
+        out.append(items[i : i + k])
+        i += k
+    return [g for g in out if g]
 
 
 def _needs_mounting(stages: StageConfigs) -> bool:

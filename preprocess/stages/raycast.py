@@ -534,6 +534,19 @@ def run_raycast_chunk(job: Job, start: int, stop: int) -> None:
     run_part(raycast_spec(job), start, stop, _compute_part(job, start, stop))
 
 
+def run_raycast_chunks(job: Job, ranges: tuple[tuple[int, int], ...]) -> None:
+    """Consecutive parts of a sequence in one process, one after the other.
+
+    Their scans then share this process's scene cache: handed to workers one part at a time,
+    parts of one block alternate between workers and each worker builds every block's scene
+    (measured on 200 scans with block scenes: 9 builds instead of 5, +48% raycast CPU). Each
+    part is written (or skipped) as ``run_raycast_chunk`` does, so a run killed half-way keeps
+    the parts it finished.
+    """
+    for a, b in ranges:
+        run_raycast_chunk(job, a, b)
+
+
 def run_raycast(job: Job) -> StageOutput:
     """The raycast stage of a sequence for ``job.target``.
 

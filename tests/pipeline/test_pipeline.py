@@ -10,7 +10,8 @@ import zarr
 from conftest import config_text
 
 from adaptlps.preprocess.config import load_config
-from adaptlps.preprocess.runner import Pipeline
+from adaptlps.preprocess.runner import Pipeline, SerialExecutor, _contiguous
+from adaptlps.preprocess.stages.raycast import run_raycast_chunks
 from adaptlps.shared.errors import ConfigError, DataError
 from adaptlps.shared.sensors import preset
 from adaptlps.shared.store import TMP_MARK, find_shards, open_shards
@@ -103,6 +104,44 @@ def test_changed_parameter_recomputes_only_downstream(baseline, tmp_path, world_
         "range_image"
     ][:]
     assert not np.array_equal(before, after)
+
+
+class _TwoWorkers(SerialExecutor):
+    """Runs tasks at once, like SerialExecutor, but says it has two workers; records tasks."""
+
+    _max_workers = 2
+
+    def __init__(self):
+        self.calls = []
+
+    def submit(self, fn, /, *args, **kwargs):
+        self.calls.append((fn.__name__, args))
+        return super().submit(fn, *args, **kwargs)
+
+
+def test_raycast_runs_of_consecutive_chunks_give_the_same_scans(baseline, tmp_path, world_roots):
+    cfg = copy_run(baseline, tmp_path, world_roots, "[raycast]\nsurfel_scale = 0.8\n")
+    ex = _TwoWorkers()
+    p = Pipeline(cfg, ex, progress=False)
+    assert p.workers == 2
+    report = p.virtual_scans(cfg.pair())
+    runs = [args for name, args in ex.calls if name == "_task" and args[0] is run_raycast_chunks]
+    # 3 chunks of one sequence, two workers: a run of 2 consecutive chunks and a run of 1.
+    assert [len(a[2]) for a in runs] == [2, 1] and runs[0][2][0][1] == runs[0][2][1][0]
+    assert report.computed["raycast@b"] == 3  # counted in chunks
+    serial = copy_run(baseline, tmp_path / "serial", world_roots, "[raycast]\nsurfel_scale = 0.8\n")
+    Pipeline(serial, progress=False).virtual_scans(serial.pair())  # one chunk per task
+    a, b = (
+        zarr.open_group(str(root / "shards/a-to-b/virtual-train.zarr"), mode="r")["range_image"][:]
+        for root in (tmp_path, tmp_path / "serial")
+    )
+    np.testing.assert_array_equal(a, b)
+
+
+def test_contiguous_groups():
+    assert _contiguous([1, 2, 3, 4, 5], 2) == [[1, 2, 3], [4, 5]]
+    assert _contiguous([1, 2], 5) == [[1], [2]]
+    assert _contiguous([], 3) == []
 
 
 def test_uncorrected_variant(baseline, tmp_path, world_roots):
