@@ -267,15 +267,12 @@ def qualitative_panels(
         for c in np.flatnonzero(shown)
     ]
     if handles:
-        axes[1].legend(
-            handles=handles,
-            loc="upper left",
-            bbox_to_anchor=(1.008, 1.0),
-            borderaxespad=0.0,
-            fontsize=7,
+        _side_legend(
+            axes[1],
+            handles,
+            "upper left",
+            1.0,
             labelspacing=0.25,
-            handlelength=1.2,
-            frameon=False,
             title="classes",
             title_fontsize=8,
             alignment="left",
@@ -290,17 +287,22 @@ def qualitative_panels(
             (NOT_EVALUATED, "invalid / unlabelled"),
         )
     ]
-    axes[-1].legend(
-        handles=error_handles,
-        loc="lower left",
-        bbox_to_anchor=(1.008, 0.0),
+    _side_legend(axes[-1], error_handles, "lower left", 0.0, labelspacing=0.2)
+    return _save(fig, path)
+
+
+def _side_legend(ax, handles, loc: str, y: float, **style) -> None:
+    """A small frameless legend just right of ``ax``, its ``loc`` corner at height ``y``."""
+    ax.legend(
+        handles=handles,
+        loc=loc,
+        bbox_to_anchor=(1.008, y),
         borderaxespad=0.0,
         fontsize=7,
-        labelspacing=0.2,
         handlelength=1.2,
         frameon=False,
+        **style,
     )
-    return _save(fig, path)
 
 
 # --- 2. per-class bars ----------------------------------------------------------------------------

@@ -8,11 +8,9 @@ import numpy as np
 import torch
 
 from adaptlps.shared.labels import label_space
-from adaptlps.train.checkpoint import config_of, load_checkpoint, restore_module
+from adaptlps.train.checkpoint import config_of, load_checkpoint
 from adaptlps.train.data import DataStats, ShardSet, find_stores
-from adaptlps.train.loop import _build_adapter, _calibrated, _replace
-from adaptlps.train.model import PanopticNet
-from adaptlps.train.postprocess import panoptic_from_outputs
+from adaptlps.train.loop import load_for_evaluation, panoptic_of
 
 __all__ = ["predict_scan", "target_scan"]
 
@@ -49,44 +47,16 @@ def predict_scan(
     The model sees the scan as ``adaptlps-eval`` would: through IMN when the run has one, with
     PDC-Lite (``auto``: when the run calibrates) recomputed on the target training scans.
     """
-    state = load_checkpoint(checkpoint)
-    cfg = _replace(config_of(state, checkpoint), workers=0)
-    device = torch.device("cpu")
-    space = label_space(cfg.label_space)
-    stats = DataStats.from_dict(state["data_stats"])
-    model = PanopticNet(cfg.model, space.num_classes)
-    restore_module(model, state["model"], "model", checkpoint)
-    adapter = None
-    if state["adapter"] is not None:
-        adapter = _build_adapter(cfg, model, device)
-        if adapter is not None:
-            restore_module(adapter, state["adapter"], "adapter", checkpoint)
-            adapter.eval()
-    if calibration == "auto":
-        calibration = "pdc-lite" if cfg.calibrates else "none"
-    if calibration != "none":
-        cal = ShardSet(find_stores(cfg, shards_dir, "target", "train"), stats, space)
-        model = _calibrated(
-            model, adapter, cal, cfg, device, "first" if calibration == "pdc-lite" else "all"
-        )
-    model.eval()
-    shards = ShardSet(find_stores(cfg, shards_dir, "target", "val"), stats, space)
+    m = load_for_evaluation(
+        checkpoint, shards_dir, calibration, workers=0, device=torch.device("cpu")
+    )
+    m.model.eval()
+    if m.adapter is not None:
+        m.adapter.eval()
+    shards = ShardSet(find_stores(m.cfg, shards_dir, "target", "val"), m.stats, m.space)
     item = shards.load(index % len(shards))
     image = torch.from_numpy(item["image"])[None]
-    mask = torch.from_numpy(item["mask"])[None]
-    if adapter is not None:
-        image = adapter.prepare_target(image)
-    out = model(image)
-    things = () if cfg.semantic_only else space.things
-    sem, _ = panoptic_from_outputs(
-        out["semantic_logits"],
-        out["center"],
-        out["offset"],
-        things,
-        cfg.center_threshold,
-        cfg.nms_kernel,
-        cfg.top_k,
-        mask=mask,
-        ignore_index=space.ignore_index,
-    )
+    if m.adapter is not None:
+        image = m.adapter.prepare_target(image)
+    sem, _ = panoptic_of(m.model(image), torch.from_numpy(item["mask"])[None], m.cfg, m.space)
     return sem[0].numpy()

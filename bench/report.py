@@ -50,12 +50,10 @@ def _machine() -> str:
     ).replace("  ", " ")
 
 
-def _store_sizes(shards_dir: Path, plan: Plan) -> list[str]:
-    from adaptlps.shared.store import find_shards
-
+def _store_sizes(stores: list, plan: Plan) -> list[str]:
     lines = []
     names = {p.source for p in plan.config.pairs} | {p.target for p in plan.config.pairs}
-    for s in sorted(find_shards(shards_dir), key=lambda s: str(s.path)):
+    for s in sorted(stores, key=lambda s: str(s.path)):
         a = s.attrs
         owner = a.get("dataset") if s.role != "virtual" else a.get("source_dataset")
         if owner not in names or not a.get("pose_corrected", True):
@@ -68,11 +66,9 @@ def _store_sizes(shards_dir: Path, plan: Plan) -> list[str]:
     return lines
 
 
-def _store_commits(shards_dir: Path) -> list[str]:
+def _store_commits(stores: list) -> list[str]:
     # The commits that wrote the shard stores (their provenance attrs), short form.
-    from adaptlps.shared.store import find_shards
-
-    shas = {s.attrs.get("provenance", {}).get("git_sha") for s in find_shards(shards_dir)}
+    shas = {s.attrs.get("provenance", {}).get("git_sha") for s in stores}
     return sorted((sha or "unknown")[:10] for sha in shas)
 
 
@@ -169,11 +165,8 @@ def _step_times(plan: Plan, runs_dir: Path) -> dict[str, float]:
     return out
 
 
-def _virtual_rates(plan: Plan, timings: dict, shards_dir: Path) -> list[str]:
-    from adaptlps.shared.store import find_shards
-
+def _virtual_rates(plan: Plan, timings: dict, stores: list) -> list[str]:
     lines = []
-    stores = find_shards(shards_dir)
     for pair, _ in plan.preprocessing():
         t = timings.get(f"preprocess/{pair.name}")
         scans = sum(
@@ -232,14 +225,9 @@ def _verdict(plan: Plan, lookup) -> list[str]:
         )
         if math.isnan(ours) or math.isnan(best):
             open_.append(pair)
-        elif ours > best:
-            wins.append(
-                f"{pair} ({100 * ours:.0f}% against {best_name.upper()}'s {100 * best:.0f}%)"
-            )
-        else:
-            losses.append(
-                f"{pair} ({100 * ours:.0f}% against {best_name.upper()}'s {100 * best:.0f}%)"
-            )
+            continue
+        text = f"{pair} ({100 * ours:.0f}% against {best_name.upper()}'s {100 * best:.0f}%)"
+        (wins if ours > best else losses).append(text)
     lines = []
     if wins:
         lines.append(
@@ -290,19 +278,15 @@ def _figures(plan: Plan, runs_dir: Path, shards_dir: Path, fig_dir: Path, lookup
         )
         out.append(f"![qualitative {pair.name}]({path.parent.name}/{path.name})")
     main = plan.config.main_pair.name
+    methods = {m: tables.METHOD_NAMES[m] for m in ("source-only", "gca", "udabp", "adaptlps")}
     results = {}
-    for m, label in (
-        ("source-only", "No adaptation"),
-        ("gca", "GCA"),
-        ("udabp", "UDABP"),
-        ("adaptlps", "AdaptLPS"),
-    ):
+    for m, label in methods.items():
         metrics = lookup(f"{main}/{m}/s{seed}", "target")
         if metrics is not None:
             results[label] = metrics
     oracle = plan.tagged("oracle", plan.config.main_pair.target)
     if oracle and lookup(oracle[0].name, "target") is not None:
-        results["Target oracle"] = lookup(oracle[0].name, "target")
+        results[tables.METHOD_NAMES["oracle"]] = lookup(oracle[0].name, "target")
     if results:
         path = figures.per_class_bars(
             fig_dir / "per-class-pq.png",
@@ -312,15 +296,7 @@ def _figures(plan: Plan, runs_dir: Path, shards_dir: Path, fig_dir: Path, lookup
             title=f"PQ per class, {main} (seed {seed})",
         )
         out.append(f"![PQ per class]({path.parent.name}/{path.name})")
-    runs = {
-        label: runs_dir / f"{main}/{m}/s{seed}" / "metrics.jsonl"
-        for m, label in (
-            ("source-only", "No adaptation"),
-            ("gca", "GCA"),
-            ("udabp", "UDABP"),
-            ("adaptlps", "AdaptLPS"),
-        )
-    }
+    runs = {label: runs_dir / f"{main}/{m}/s{seed}/metrics.jsonl" for m, label in methods.items()}
     path = figures.training_curves(
         fig_dir / "training-curves.png",
         runs,
@@ -381,15 +357,16 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
         "`nuscenes`, urban Pandar64 `pandaset`); labelled target scans are used for evaluation "
         "and for the oracle only.",
     ]
-    from adaptlps.shared.store import git_sha
+    from adaptlps.shared.store import find_shards, git_sha
 
-    commits = _store_commits(shards_dir) if shards_dir.is_dir() else []
+    stores = find_shards(shards_dir) if shards_dir.is_dir() else []  # opened once, used thrice
+    commits = _store_commits(stores)
     L.append(
         f"- **Code:** this report was written at commit {(git_sha() or 'unknown')[:10]}"
         + (f"; the shard stores were written at {', '.join(commits)}." if commits else ".")
         + " A later commit may give other numbers: `make benchmark` reruns what changed."
     )
-    sizes = _store_sizes(shards_dir, plan)
+    sizes = _store_sizes(stores, plan)
     if sizes:
         L += [
             "",
@@ -482,7 +459,7 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
                 "```",
             ]
     L += ["", "## Timings", ""]
-    rates = _virtual_rates(plan, timings, shards_dir)
+    rates = _virtual_rates(plan, timings, stores)
     if rates:
         L += ["Preprocessing, as measured by the session that computed it:", "", *rates, ""]
     cal = _calibration_times(runs_dir, timings)

@@ -374,7 +374,6 @@ def evaluate(
         space.num_classes, space.ignore_index, space.things, cfg.eval_min_points, space.names
     )
     is_thing = space.thing_mask()
-    things = () if cfg.semantic_only else space.things
     autocast = (
         torch.autocast("cuda", dtype=torch.bfloat16)
         if cfg.amp and device.type == "cuda"
@@ -387,17 +386,7 @@ def evaluate(
             image = adapter.prepare_target(image)
         with autocast:
             out = model(image)
-        sem, inst = panoptic_from_outputs(
-            out["semantic_logits"],
-            out["center"],
-            out["offset"],
-            things,
-            cfg.center_threshold,
-            cfg.nms_kernel,
-            cfg.top_k,
-            mask=b["mask"].to(device),
-            ignore_index=space.ignore_index,
-        )
+        sem, inst = panoptic_of(out, b["mask"].to(device), cfg, space)
         sem, inst = sem.cpu().numpy(), inst.cpu().numpy()
         preds_s, preds_i, gts_s, gts_i = [], [], [], []
         for j in range(len(sem)):
@@ -419,6 +408,86 @@ def evaluate(
     if adapter is not None:
         adapter.train(adapter_training)
     return evaluator.compute()
+
+
+def panoptic_of(out: dict, mask: torch.Tensor, cfg: TrainConfig, space: LabelSpace):
+    """Semantic and instance ids (B, H, W) from the network's outputs, as the run sets them."""
+    return panoptic_from_outputs(
+        out["semantic_logits"],
+        out["center"],
+        out["offset"],
+        () if cfg.semantic_only else space.things,
+        cfg.center_threshold,
+        cfg.nms_kernel,
+        cfg.top_k,
+        mask=mask,
+        ignore_index=space.ignore_index,
+    )
+
+
+@dataclass
+class EvalModel:
+    """A checkpoint ready to evaluate: its network (recalibrated if asked), adapter and setting."""
+
+    model: torch.nn.Module
+    adapter: torch.nn.Module | None
+    cfg: TrainConfig
+    space: LabelSpace
+    stats: DataStats
+    calibration: str
+    device: torch.device
+
+
+def load_for_evaluation(
+    path: str | Path,
+    shards_dir: str | Path,
+    calibration: str = "auto",
+    role: str = "target",
+    dataset: str | None = None,
+    workers: int | None = None,
+    device: torch.device | None = None,
+) -> EvalModel:
+    """Load a checkpoint and recalibrate its batch norms on ``role``'s training stores if asked.
+
+    Args:
+        calibration: ``auto`` (as the run evaluated), ``none``, ``pdc-lite`` or ``pdc``.
+        role, dataset: which stores (see ``evaluate_checkpoint``).
+        workers: loader processes (default: the checkpoint's).
+        device: default: the checkpoint's setting.
+    """
+    state = load_checkpoint(path)
+    cfg = config_of(state, path)
+    if workers is not None:
+        cfg = _replace(cfg, workers=workers)
+    if role not in ("target", "source"):
+        raise ConfigError(f"role must be target or source, got {role!r}")
+    if dataset:
+        cfg = _replace(cfg, **{f"{role}_dataset": dataset})
+    device = device or _device(cfg)
+    space = label_space(cfg.label_space)
+    if state["num_classes"] != space.num_classes:
+        raise ConfigError(
+            f"{path}: {state['num_classes']} classes but label space {space.name} "
+            f"has {space.num_classes}"
+        )
+    stats = DataStats.from_dict(state["data_stats"])
+    model = PanopticNet(cfg.model, space.num_classes).to(device)
+    restore_module(model, state["model"], "model", path)
+    adapter = None
+    if state["adapter"] is not None:
+        adapter = _build_adapter(cfg, model, device)
+        if adapter is not None:
+            restore_module(adapter, state["adapter"], "adapter", path)
+    if calibration == "auto":
+        calibration = "pdc-lite" if cfg.calibrates else "none"
+    if calibration not in ("none", "pdc-lite", "pdc"):
+        raise ConfigError(f"calibration must be auto, none, pdc-lite or pdc, got {calibration!r}")
+    if calibration != "none":
+        cal = ShardSet(find_stores(cfg, shards_dir, role, "train"), stats, space)
+        model = _calibrated(
+            model, adapter, cal, cfg, device, mode="first" if calibration == "pdc-lite" else "all"
+        )
+    return EvalModel(model, adapter, cfg, space, stats, calibration, device)
 
 
 def evaluate_checkpoint(
@@ -445,48 +514,17 @@ def evaluate_checkpoint(
         ``{"checkpoint", "split", "calibration", "label_space",
         "metrics": PanopticEvaluator.compute()}``.
     """
-    state = load_checkpoint(path)
-    cfg = config_of(state, path)
-    if workers is not None:
-        cfg = _replace(cfg, workers=workers)
-    if role not in ("target", "source"):
-        raise ConfigError(f"role must be target or source, got {role!r}")
-    if dataset:
-        cfg = _replace(cfg, **{f"{role}_dataset": dataset})
-    device = _device(cfg)
-    stores = find_stores(cfg, shards_dir, role, split)
-    space = label_space(cfg.label_space)
-    if state["num_classes"] != space.num_classes:
-        raise ConfigError(
-            f"{path}: {state['num_classes']} classes but label space {space.name} "
-            f"has {space.num_classes}"
-        )
-    stats = DataStats.from_dict(state["data_stats"])
-    model = PanopticNet(cfg.model, space.num_classes).to(device)
-    restore_module(model, state["model"], "model", path)
-    adapter = None
-    if state["adapter"] is not None:
-        adapter = _build_adapter(cfg, model, device)
-        if adapter is not None:
-            restore_module(adapter, state["adapter"], "adapter", path)
-    if calibration == "auto":
-        calibration = "pdc-lite" if cfg.calibrates else "none"
-    if calibration not in ("none", "pdc-lite", "pdc"):
-        raise ConfigError(f"calibration must be auto, none, pdc-lite or pdc, got {calibration!r}")
-    if calibration != "none":
-        cal = ShardSet(find_stores(cfg, shards_dir, role, "train"), stats, space)
-        model = _calibrated(
-            model, adapter, cal, cfg, device, mode="first" if calibration == "pdc-lite" else "all"
-        )
-    shards = ShardSet(stores, stats, space, with_points=cfg.eval_on_points)
-    metrics = evaluate(model, shards, cfg, space, device, adapter=adapter)
+    m = load_for_evaluation(path, shards_dir, calibration, role, dataset, workers)
+    stores = find_stores(m.cfg, shards_dir, role, split)
+    shards = ShardSet(stores, m.stats, m.space, with_points=m.cfg.eval_on_points)
+    metrics = evaluate(m.model, shards, m.cfg, m.space, m.device, adapter=m.adapter)
     return {
         "checkpoint": str(path),
         "split": split,
         "role": role,
         "dataset": stores[0].attrs.get("dataset", ""),
-        "calibration": calibration,
-        "label_space": space.name,
+        "calibration": m.calibration,
+        "label_space": m.space.name,
         "metrics": metrics,
     }
 
