@@ -204,6 +204,12 @@ class RaycastConfig:
             every map tile within the sensor's range of the square).
         whole_map_voxels: maps with at most this many voxels (short sequences) make a single
             scene for the whole sequence instead.
+        return_model: "estimated": drop virtual returns where the target sensor does not
+            return (its ego body, dark road), with the per-pixel keep probability estimated
+            from the target's training scans (``stages.returns``); "off": ideal virtual scans.
+        return_model_bins: column bins of the return model (per row).
+        return_model_scans: the target scans it is estimated from (at most; evenly spaced).
+        seed: the return model's draws; scan ``frame`` uses ``(seed, frame)``.
     """
 
     backend: str = "open3d"
@@ -216,9 +222,19 @@ class RaycastConfig:
     thing_surfel_factor: float = 0.7
     scene_block_m: float = 40.0
     whole_map_voxels: int = 3_000_000
+    return_model: str = "estimated"
+    return_model_bins: int = 64
+    return_model_scans: int = 200
+    seed: int = 0
 
     def __post_init__(self):
         _choice("raycast", "backend", self.backend, ("open3d", "embreex"))
+        _choice("raycast", "return_model", self.return_model, ("estimated", "off"))
+        _positive(
+            "raycast",
+            return_model_bins=self.return_model_bins,
+            return_model_scans=self.return_model_scans,
+        )
         _choice("raycast", "surfel_shape", self.surfel_shape, ("square", "triangle"))
         _choice("raycast", "target_tilt", self.target_tilt, ("estimated", "sensor", "level"))
         if isinstance(self.target_height_m, str):
@@ -314,7 +330,9 @@ class DatasetConfig:
         sensor: its sensor model.
         splits: split name -> sequence names (a tuple), or a string: "all", "last" (the last
             sequence, when there are at least two), "rest" (what no other split takes), or a
-            split name of the reader ("train", "valid").
+            split name of the reader ("train", "valid"); empty (no ``split`` key): the reader's
+            official splits. Sequences without labels only ever go to a split named "test"
+            (``adaptlps.preprocess.datasets.resolve_splits``).
         options: extra keyword arguments of the reader.
         ground_truth: the synthetic world's ground-truth store, if any.
         label_space: "challenge16" or "sem13".
@@ -604,7 +622,7 @@ def _dataset(name: str, table: dict, sensors: dict, base_dir: Path) -> DatasetCo
         sensor = load_sensor(table["sensor"], sensors)
     except ConfigError as e:
         raise ConfigError(f"[{where}] sensor: {e}") from None
-    splits = _splits(where, table.get("split", {"all": "all"}))
+    splits = _splits(where, table["split"]) if "split" in table else {}
     label_space = table.get("label_space", "challenge16")
     if label_space not in LABEL_SPACES:
         raise ConfigError(f"[{where}] label_space must be one of {list(LABEL_SPACES)}")

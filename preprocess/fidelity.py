@@ -207,6 +207,102 @@ def naive_projection(
     )
 
 
+def coverage_ratio(
+    virtual_mask: np.ndarray,
+    naive_mask: np.ndarray,
+    target: SensorModel,
+    source: SensorModel,
+) -> dict:
+    """Returns of a virtual scan against naive re-projection, in the source's vertical FOV.
+
+    Only the target rows whose beams lie within the source sensor's elevations count (above or
+    below them a virtual scan has only what other poses saw).
+
+    Args:
+        virtual_mask, naive_mask: (H, W) bool returns of the target sensor's image.
+        target: the target sensor (its rows).
+        source: the source sensor (its vertical field of view).
+
+    Returns:
+        {"virtual": share of the rows' pixels returned, "naive": likewise, "ratio": virtual /
+        naive, "rows": rows counted, "per_row": {elevation_deg: {"virtual", "naive",
+        "ratio"}}}.
+    """
+    el = np.asarray(target.elevations_deg)
+    rows = (el >= min(source.elevations_deg)) & (el <= max(source.elevations_deg))
+    v = np.asarray(virtual_mask, bool)[rows]
+    n = np.asarray(naive_mask, bool)[rows]
+    per_row = {}
+    for e, vr, nr in zip(el[rows].tolist(), v.mean(axis=1), n.mean(axis=1), strict=True):
+        per_row[round(e, 2)] = {
+            "virtual": float(vr),
+            "naive": float(nr),
+            "ratio": float(vr / nr) if nr > 0 else float("nan"),
+        }
+    vm, nm = float(v.mean()) if v.size else 0.0, float(n.mean()) if n.size else 0.0
+    return {
+        "virtual": vm,
+        "naive": nm,
+        "ratio": vm / nm if nm > 0 else float("nan"),
+        "rows": int(rows.sum()),
+        "per_row": per_row,
+    }
+
+
+def render_scan_alone(
+    points: np.ndarray,
+    semantic: np.ndarray,
+    source: SensorModel,
+    target: SensorModel,
+    map_cfg,
+    ray_cfg,
+    T_target_source: np.ndarray | None = None,
+) -> dict:
+    """One scan as the whole static map, rendered by the target sensor from the source pose.
+
+    The sparsest map there is (every gap between the source's rings stays open): the test and
+    benchmark of how surfels are sized.
+
+    Args:
+        points: (N, 3) float32 source points, source sensor frame.
+        semantic: (N,) uint8 classes (challenge16).
+        source, target: the sensors.
+        map_cfg, ray_cfg: MapConfig and RaycastConfig.
+        T_target_source: (4, 4) the target sensor's pose in the source frame (default: the
+            same pose).
+
+    Returns:
+        {"virtual": VirtualScan, "naive": Image, "coverage": ``coverage_ratio``, "voxels": int}.
+    """
+    from adaptlps.preprocess.stages.aggregate import StaticPoints, aggregate_static_map
+    from adaptlps.preprocess.stages.mesh import DynamicMeshes
+    from adaptlps.preprocess.stages.raycast import StaticScene, raycast_scan
+
+    pts = np.asarray(points, np.float32)
+    n = len(pts)
+    sem = np.asarray(semantic, np.uint8)
+    T = np.eye(4) if T_target_source is None else np.asarray(T_target_source, np.float64)
+    static = StaticPoints(
+        pts, np.zeros(n, np.float32), sem, np.zeros(n, np.uint32), np.eye(4, dtype=np.float64)
+    )
+    tiles = list(
+        aggregate_static_map(
+            [static], np.zeros((1, 3)), map_cfg, source.min_range_m, source_sensor=source
+        )
+    )
+    scene = StaticScene.from_tiles(tiles, ray_cfg, map_cfg.voxel_m)
+    vs = raycast_scan(scene, DynamicMeshes.empty(), target, T, np.eye(4), ray_cfg.backend)
+    naive = naive_projection(
+        pts, np.zeros(n, np.float32), sem, np.zeros(n, np.uint32), np.linalg.inv(T), target
+    )
+    return {
+        "virtual": vs,
+        "naive": naive,
+        "coverage": coverage_ratio(vs.mask, naive.mask, target, source),
+        "voxels": int(sum(len(t) for t in tiles)),
+    }
+
+
 def ground_truth_store(root: Path, configured: Path | None = None):
     """Open a synthetic dataset's ground truth (``configured``, else root/groundtruth.zarr)."""
     path = Path(configured) if configured else Path(root) / GT_STORE
@@ -317,7 +413,10 @@ def evaluate_pair(
         sensor_name: the ground-truth sensor (default: the target dataset's sensor name).
 
     Returns:
-        {"virtual": metrics, "naive": metrics, "mounting": ..., "gt_sensor": name}.
+        {"virtual": metrics, "naive": metrics, "mounting": ..., "gt_sensor": name, "against":
+        {"ideal": {"virtual", "naive"}, "recorded": {...}} (both kinds the store holds; the
+        top-level metrics are those of ``kind``), "return_model": whether virtual scans had
+        the target's return model}.
     """
     from adaptlps.preprocess.stages.common import ChunkReader, open_sequence, read_scan
     from adaptlps.preprocess.stages.intensity import intensity_of, intensity_spec
@@ -335,6 +434,12 @@ def evaluate_pair(
     classes = expressible_classes(src.format, src.label_space)
     acc_v, acc_n = FidelityAccumulator(classes=classes), FidelityAccumulator(classes=classes)
     acc_vc, acc_nc = FidelityAccumulator(classes=classes), FidelityAccumulator(classes=classes)
+    # The other kind of ground truth too, where the store has it: against the ideal scans a
+    # return model can only lose pixels; against the recorded ones it should gain.
+    other = "recorded" if kind == "ideal" else "ideal"
+    if name not in gt or other not in gt[name]:
+        other = None
+    acc_o = {m: FidelityAccumulator(classes=classes) for m in ("virtual", "naive")}
     T_dw = gt["T_dataset_world"][:]
     for jobs in pipeline.jobs(src, pair.stages).values():
         for job in jobs:
@@ -361,6 +466,10 @@ def evaluate_pair(
                     scan.points, scan.intensity, scan.semantic, scan.instance, T_ts, sensor
                 )
                 acc_n.add(naive, truth)
+                if other is not None:
+                    truth_o = gt_image(gt, name, row, other)
+                    acc_o["virtual"].add(virtual, truth_o)
+                    acc_o["naive"].add(naive, truth_o)
                 # The same comparison on the pixels both methods return (their common support):
                 # naive returns only where source points happen to fall, the easy pixels.
                 common = virtual.mask & naive.mask
@@ -371,7 +480,21 @@ def evaluate_pair(
     lo, hi = min(src.sensor.elevations_deg), max(src.sensor.elevations_deg)
     el = np.asarray(sensor.elevations_deg)
     in_fov = (el >= lo) & (el <= hi)
+    against = {
+        kind: {"virtual": acc_v.metrics(), "naive": acc_n.metrics()},
+    }
+    if other is not None:
+        against[other] = {m: a.metrics() for m, a in acc_o.items()}
+
+    def per_row(acc):
+        if acc.row_inter is None:
+            return []
+        return (acc.row_inter / np.maximum(acc.row_union, 1)).round(4).tolist()
+
     return {
+        "against": against,
+        "hit_iou_per_row": {"virtual": per_row(acc_v), "naive": per_row(acc_n)},
+        "return_model": target.return_keep is not None,
         "classes": [n for n, c in zip(CHALLENGE16.names, classes, strict=True) if c],
         "source_fov_deg": [float(lo), float(hi)],
         "hit_iou_in_source_fov": {

@@ -96,7 +96,9 @@ def sequence_info(
             tilts.append(plane.tilt_deg)
         if scan.ring is not None:
             beams.append(count_beams(scan.points, scan.ring))
-            info.beams_method = "distinct ring indices"
+            # SemanticKITTI has no ring field: its reader's rings come from scan unfolding.
+            unfolded = type(reader).__name__ == "SemanticKittiReader"
+            info.beams_method = "scan unfolding" if unfolded else "distinct ring indices"
             el = beam_elevations_from_rings(scan.points, scan.ring)
         elif reader.sensor == "pandar64":
             r, _, _ = preset("pandar64").project(scan.points)

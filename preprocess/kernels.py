@@ -360,13 +360,24 @@ def nearest_per_pixel(rows, cols, ranges, H, W):
 
 
 @numba.njit(cache=True, nogil=True)
-def voxel_normals(ijk, pts, min_neighbours, max_radius):
-    """PCA normal and neighbour spacing of every voxel from the voxels around it.
+def voxel_normals(ijk, pts, min_neighbours, max_radius, linear_ratio=0.05):
+    """PCA normal, neighbour spacing and covering gap of every voxel from the voxels around it.
 
     For each voxel the neighbourhood is the cube of voxels within ``r`` cells, ``r`` growing
-    from 1 to ``max_radius`` until it holds ``min_neighbours`` voxels (sparse, far-away surfaces
-    take wider neighbourhoods). The normal is the eigenvector of the smallest eigenvalue of the
-    neighbours' covariance; spacing is the median distance to the (up to) 4 nearest neighbours.
+    from 1 to ``max_radius`` until it holds ``min_neighbours`` voxels and is not *linear*
+    (sparse, far-away surfaces take wider neighbourhoods; a single scan's ring, a line of voxels
+    along the ground, grows until it reaches the next ring). The normal is the eigenvector of
+    the smallest eigenvalue of the neighbours' covariance; spacing is the median distance to the
+    (up to) 4 nearest neighbours.
+
+    Spacing is the along-ring distance on a single scan's map; what a surfel must bridge is the
+    largest gap around the voxel, across the rings. ``gap`` measures it: the neighbours are
+    sorted into 8 sectors of 45 degrees around the normal (in the tangent plane) and gap is the
+    4th smallest of the sectors' nearest distances. On a dense surface every sector has a
+    neighbour one voxel away (gap ~ spacing); between rings b apart, 2 sectors along the ring
+    hold near neighbours and the other 6 hold the next ring's (gap ~ b); at a surface's edge
+    half the sectors are empty but the other 4 still give the spacing (no overhang). Fewer than
+    4 occupied sectors (a lone line of voxels): inf.
 
     Neighbours are found through a 2D index of voxel columns: the voxels are sorted by
     (ix, iy, iz), so each (ix, iy) column is one run of the arrays, and a (nx, ny) table of run
@@ -378,17 +389,23 @@ def voxel_normals(ijk, pts, min_neighbours, max_radius):
         pts: (M, 3) float64 voxel mean positions.
         min_neighbours: neighbours wanted (the voxel itself included).
         max_radius: largest cube radius in cells.
+        linear_ratio: a neighbourhood whose middle covariance eigenvalue is below this share of
+            the largest is linear (its smallest eigenvector says nothing about the surface).
 
     Returns:
         normal (M, 3) float64 (unoriented; +Z where fewer than 3 voxels were found),
-        spacing (M,) float64 (inf where the voxel has no neighbour), count (M,) int64.
+        spacing (M,) float64 (inf where the voxel has no neighbour), count (M,) int64,
+        gap (M,) float64 (inf: fewer than 4 sectors hold a neighbour), linear (M,) bool
+        (fewer than 3 neighbours, or a linear neighbourhood at the largest radius).
     """
     m = ijk.shape[0]
     normal = np.zeros((m, 3), np.float64)
     spacing = np.full(m, np.inf, np.float64)
+    gap = np.full(m, np.inf, np.float64)
     count = np.zeros(m, np.int64)
+    linear = np.zeros(m, np.bool_)
     if m == 0:
-        return normal, spacing, count
+        return normal, spacing, count, gap, linear
     x0 = ijk[:, 0].min()
     y0 = ijk[:, 1].min()
     nx = ijk[:, 0].max() - x0 + 1
@@ -404,14 +421,17 @@ def voxel_normals(ijk, pts, min_neighbours, max_radius):
         stop[cx, cy] = i + 1
     cov = np.empty((3, 3), np.float64)
     near = np.empty(4, np.float64)
+    sector = np.empty(8, np.float64)
+    lam = np.empty(3, np.float64)
     for i in range(m):
         ix = ijk[i, 0] - x0
         iy = ijk[i, 1] - y0
         iz = ijk[i, 2]
         n = 0
-        sx = sy = sz = 0.0
-        sxx = sxy = sxz = syy = syz = szz = 0.0
+        is_linear = True
+        rr = 1
         for r in range(1, max_radius + 1):
+            rr = r
             n = 0
             sx = sy = sz = 0.0
             sxx = sxy = sxz = syy = syz = szz = 0.0
@@ -448,7 +468,17 @@ def voxel_normals(ijk, pts, min_neighbours, max_radius):
                                     near[k] = near[k - 1]
                                     k -= 1
                                 near[k] = d
-            if n >= min_neighbours:
+            if n >= 3:
+                mx, my, mz = sx / n, sy / n, sz / n
+                cov[0, 0] = sxx / n - mx * mx
+                cov[0, 1] = cov[1, 0] = sxy / n - mx * my
+                cov[0, 2] = cov[2, 0] = sxz / n - mx * mz
+                cov[1, 1] = syy / n - my * my
+                cov[1, 2] = cov[2, 1] = syz / n - my * mz
+                cov[2, 2] = szz / n - mz * mz
+                _eigenvalues(cov, lam)
+                is_linear = lam[1] < linear_ratio * lam[2]
+            if n >= min_neighbours and not is_linear:
                 break
         count[i] = n
         found = 0
@@ -462,16 +492,76 @@ def voxel_normals(ijk, pts, min_neighbours, max_radius):
                 spacing[i] = 0.5 * (near[found // 2 - 1] + near[found // 2])
         if n < 3:
             normal[i, 2] = 1.0
+            linear[i] = True
             continue
-        mx, my, mz = sx / n, sy / n, sz / n
-        cov[0, 0] = sxx / n - mx * mx
-        cov[0, 1] = cov[1, 0] = sxy / n - mx * my
-        cov[0, 2] = cov[2, 0] = sxz / n - mx * mz
-        cov[1, 1] = syy / n - my * my
-        cov[1, 2] = cov[2, 1] = syz / n - my * mz
-        cov[2, 2] = szz / n - mz * mz
+        linear[i] = is_linear
         _smallest_eigenvector(cov, normal[i])
-    return normal, spacing, count
+        if is_linear:
+            continue  # no tangent plane to sort neighbours in: gap stays inf
+        # Sectors around the normal, over the final neighbourhood (radius rr).
+        nxv, nyv, nzv = normal[i, 0], normal[i, 1], normal[i, 2]
+        if abs(nxv) < 0.9:
+            hx, hy, hz = 1.0, 0.0, 0.0
+        else:
+            hx, hy, hz = 0.0, 1.0, 0.0
+        ux, uy, uz = nyv * hz - nzv * hy, nzv * hx - nxv * hz, nxv * hy - nyv * hx
+        un = np.sqrt(ux * ux + uy * uy + uz * uz)
+        ux, uy, uz = ux / un, uy / un, uz / un
+        wx, wy, wz = nyv * uz - nzv * uy, nzv * ux - nxv * uz, nxv * uy - nyv * ux
+        for k in range(8):
+            sector[k] = np.inf
+        for cx in range(max(ix - rr, 0), min(ix + rr, nx - 1) + 1):
+            for cy in range(max(iy - rr, 0), min(iy + rr, ny - 1) + 1):
+                for j in range(start[cx, cy], stop[cx, cy]):
+                    dzc = ijk[j, 2] - iz
+                    if dzc < -rr:
+                        continue
+                    if dzc > rr:
+                        break
+                    if j == i:
+                        continue
+                    x = pts[j, 0] - pts[i, 0]
+                    y = pts[j, 1] - pts[i, 1]
+                    z = pts[j, 2] - pts[i, 2]
+                    a = x * ux + y * uy + z * uz
+                    b = x * wx + y * wy + z * wz
+                    k = int((np.arctan2(b, a) + np.pi) * (4.0 / np.pi)) % 8
+                    d = np.sqrt(x * x + y * y + z * z)
+                    if d < sector[k]:
+                        sector[k] = d
+        sector.sort()
+        gap[i] = sector[3]
+    return normal, spacing, count, gap, linear
+
+
+@numba.njit(cache=True, nogil=True)
+def _eigenvalues(a, out):
+    # Eigenvalues of a symmetric 3x3 matrix, ascending (the trigonometric closed form).
+    p1 = a[0, 1] ** 2 + a[0, 2] ** 2 + a[1, 2] ** 2
+    q = (a[0, 0] + a[1, 1] + a[2, 2]) / 3.0
+    p2 = (a[0, 0] - q) ** 2 + (a[1, 1] - q) ** 2 + (a[2, 2] - q) ** 2 + 2.0 * p1
+    p = np.sqrt(p2 / 6.0)
+    if p < 1e-15:
+        out[0] = out[1] = out[2] = q
+        return
+    b00 = (a[0, 0] - q) / p
+    b11 = (a[1, 1] - q) / p
+    b22 = (a[2, 2] - q) / p
+    b01 = a[0, 1] / p
+    b02 = a[0, 2] / p
+    b12 = a[1, 2] / p
+    det = (
+        b00 * (b11 * b22 - b12 * b12)
+        - b01 * (b01 * b22 - b12 * b02)
+        + b02 * (b01 * b12 - b11 * b02)
+    )
+    r = min(max(det / 2.0, -1.0), 1.0)
+    phi = np.arccos(r) / 3.0
+    hi = q + 2.0 * p * np.cos(phi)
+    lo = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    out[0] = lo
+    out[1] = 3.0 * q - hi - lo
+    out[2] = hi
 
 
 @numba.njit(cache=True, nogil=True)

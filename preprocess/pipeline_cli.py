@@ -220,6 +220,10 @@ def fidelity_cmd(cfg, scheduler, progress, src, tgt, pair_name, kind, max_scans,
     )
     click.echo(fidelity.format_table({"virtual": result["virtual"], "naive": result["naive"]}))
     click.echo(fidelity.format_fov_line(result))
+    for other, rows in result["against"].items():
+        if other != kind:
+            click.echo(f"against the {other} scans:")
+            click.echo(fidelity.format_table(rows))
     click.echo("on the pixels both return (their common support; hit_iou is 1 by construction):")
     click.echo(
         fidelity.format_table(

@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 
 from adaptlps.preprocess.cache import StageSpec
 from adaptlps.preprocess.config import DatasetConfig, PairConfig, PipelineConfig, StageConfigs
-from adaptlps.preprocess.stages import aggregate, intensity, mesh, poses, raycast, shards
+from adaptlps.preprocess.stages import aggregate, intensity, mesh, poses, raycast, returns, shards
 from adaptlps.preprocess.stages.common import (
     Job,
     Target,
@@ -164,6 +164,7 @@ class Pipeline:
         self.progress = progress
         self.report = Report()
         self.task_of: dict[str, str] = {}  # chunk key -> the task that computes it
+        self._returns: dict = {}  # return models by target (see ``return_model``)
 
     @property
     def workers(self) -> int:
@@ -176,67 +177,30 @@ class Pipeline:
     # --- jobs -----------------------------------------------------------------------------------
 
     def sequences(self, dataset: DatasetConfig) -> dict[str, list[str]]:
-        """The sequences of each split of a dataset.
+        """The sequences of each split of a dataset (``datasets.resolve_splits``)."""
+        from adaptlps.preprocess.datasets import resolve_splits
 
-        A split is a list of sequence names (all must exist), "all", "last" (the last sequence
-        in sorted order, when there are at least two), "rest" (every sequence no other split
-        takes) or a split name of the dataset's reader ("train", "valid", ...). Empty splits
-        are left out; a dataset with no sequence in any split is an error.
-        """
-        from adaptlps.preprocess.datasets import list_sequences
-
-        def listing(value):
-            try:
-                return list_sequences(dataset.format, dataset.root, value)
-            except DataError as e:
-                raise DataError(f"dataset {dataset.name!r}", str(e)) from None
-
-        present = sorted(listing("all"))
-        out: dict[str, list[str]] = {}
-        for split, value in dataset.splits.items():
-            if isinstance(value, tuple):
-                out[split] = listing(list(value))
-            elif value == "last":
-                out[split] = present[-1:] if len(present) >= 2 else []
-            elif value != "rest":
-                out[split] = listing(value)
-        taken = {s for names in out.values() for s in names}
-        for split, value in dataset.splits.items():
-            if value == "rest":
-                out[split] = [s for s in present if s not in taken]
-        out = {split: out[split] for split in dataset.splits if out.get(split)}
-        if not out:
-            raise DataError(
-                f"dataset {dataset.name!r}",
-                f"no sequences under {dataset.root} in splits {dict(dataset.splits)}",
-            )
-        seen: dict[str, str] = {}
-        for split, names in out.items():
-            for s in names:
-                if s in seen:
-                    raise ConfigError(
-                        f"[datasets.{dataset.name}.split] sequence {s!r} is in both "
-                        f"{seen[s]!r} and {split!r}"
-                    )
-                seen[s] = split
-        return out
+        return resolve_splits(dataset.format, dataset.root, dataset.splits, dataset.name)
 
     def jobs(self, dataset: DatasetConfig, stages: StageConfigs) -> dict[str, list[Job]]:
         """A Job per sequence, by split."""
         out = {}
         for split, names in self.sequences(dataset).items():
-            out[split] = [
-                Job(
-                    dataset,
-                    s,
-                    stages,
-                    self.config.run.cache_dir,
-                    self.config.run.chunk_scans,
-                    fingerprint_files(str(dataset.root), s),
-                    len(open_sequence(dataset, s, labels=False, require_poses=False)),
+            out[split] = []
+            for s in names:
+                # One reader per sequence: its length, and exactly the files it reads.
+                reader = open_sequence(dataset, s, labels=False, require_poses=False)
+                out[split].append(
+                    Job(
+                        dataset,
+                        s,
+                        stages,
+                        self.config.run.cache_dir,
+                        self.config.run.chunk_scans,
+                        fingerprint_files(str(dataset.root), s, reader.input_files()),
+                        len(reader),
+                    )
                 )
-                for s in names
-            ]
         return out
 
     # --- execution ------------------------------------------------------------------------------
@@ -370,6 +334,34 @@ class Pipeline:
         """The estimated sensor mounting of a dataset, from its pose stage."""
         return poses.mounting_estimate([open_store(poses.pose_spec(j).path) for j in jobs])
 
+    def return_model(self, tgt: DatasetConfig, jobs_by_split, mounting, stages: StageConfigs):
+        """The target's return model (keep probability per row and column bin), or None.
+
+        Estimated from the target's training split (every split when it has none), with the
+        virtual sensor's mounting; once per pipeline and target.
+        """
+        cfg = stages.raycast
+        if cfg.return_model == "off":
+            return None
+        jobs = jobs_by_split.get("train") or [j for js in jobs_by_split.values() for j in js]
+        sensor = shards.target_for(tgt, mounting, stages, True).sensor
+        key = (
+            tgt.name,
+            tuple(j.data_key for j in jobs),
+            sensor,
+            cfg.return_model_bins,
+            cfg.return_model_scans,
+        )
+        if key not in self._returns:
+            self._returns[key] = returns.estimate_return_model(
+                tgt,
+                [j.sequence for j in jobs],
+                sensor,
+                cfg.return_model_bins,
+                cfg.return_model_scans,
+            )
+        return self._returns[key]
+
     def virtual_scans(self, pair: PairConfig) -> Report:
         """Virtual, target and source shards for a pair (every stage they need)."""
         cfg = self.config
@@ -383,7 +375,8 @@ class Pipeline:
         mounting = self.mounting(all_tgt) if _needs_mounting(pair.stages) else None
         self.report.mounting = mounting
         variants = [True] + ([False] if pair.stages.shards.uncorrected else [])
-        targets = [shards.target_for(tgt, mounting, pair.stages, c) for c in variants]
+        keep = self.return_model(tgt, tgt_jobs, mounting, pair.stages)
+        targets = [shards.target_for(tgt, mounting, pair.stages, c, keep) for c in variants]
         # 2. one graph: map and mesh -> raycast chunks -> intensity chunks -> virtual shards;
         # target and source shards (they need only the pose stage) alongside.
         tasks = []
@@ -569,9 +562,11 @@ def _needs_mounting(stages: StageConfigs) -> bool:
 def target_of(pipeline: Pipeline, pair: PairConfig, pose_corrected: bool = True) -> Target:
     """The virtual sensor of a pair (runs the target's pose stage if needed)."""
     tgt = pipeline.config.dataset(pair.target)
-    jobs = [j for js in pipeline.jobs(tgt, pair.stages).values() for j in js]
+    by_split = pipeline.jobs(tgt, pair.stages)
+    jobs = [j for js in by_split.values() for j in js]
     mounting = None
     if _needs_mounting(pair.stages):
         pipeline.run_poses(jobs)
         mounting = pipeline.mounting(jobs)
-    return shards.target_for(tgt, mounting, pair.stages, pose_corrected)
+    keep = pipeline.return_model(tgt, by_split, mounting, pair.stages)
+    return shards.target_for(tgt, mounting, pair.stages, pose_corrected, keep)

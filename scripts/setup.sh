@@ -28,8 +28,9 @@ fi
 # torch would pull a multi-GB CUDA build.
 "$VENV/bin/python" -m pip install -q "torch==2.13.0"
 "$VENV/bin/python" -m pip install -q -e ".[all]"
-# The reference panoptic evaluator the tests compare against. The devkit pins numpy<2, so it is
-# installed without its dependencies; the tests load only its numpy-only evaluator module.
+# The nuScenes devkit: the reference panoptic evaluator and the loader the synthetic layout is
+# tested against. It pins numpy<2, so it is installed without its dependencies; the ones it
+# needs are in the bench extra.
 "$VENV/bin/python" -m pip install -q --no-deps "nuscenes-devkit==1.2.0"
 touch "$stamp"
 echo "setup: $VENV ready"

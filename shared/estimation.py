@@ -235,3 +235,89 @@ def count_beams(points: np.ndarray, ring: np.ndarray | None = None) -> int:
     if ring is not None:
         return int(np.unique(np.asarray(ring)).size)
     return int(unfold_scan_rows(points).max()) + 1 if len(points) else 0
+
+
+@dataclass(frozen=True)
+class CentreFit:
+    """The height of a scan's optical centre above the origin of its points' frame.
+
+    Attributes:
+        offset_m: height of the optical centre above the origin (along the frame's z, metres).
+        residual: mean soft distance (0 = on a beam, 1 = far off) of the returns' elevations
+            to the nearest beam, seen from the fitted centre.
+        residual_at_origin: the same, seen from the origin.
+        n_points: returns the fit used.
+    """
+
+    offset_m: float
+    residual: float
+    residual_at_origin: float
+    n_points: int
+
+
+def _beam_residuals(
+    points: np.ndarray, offsets_m: np.ndarray, beams_rad: np.ndarray, sigma_rad: float
+) -> np.ndarray:
+    """(K,) mean soft distance to the nearest beam of the points seen from each height."""
+    out = np.empty(len(offsets_m))
+    rho = np.hypot(points[:, 0], points[:, 1])
+    for i in range(0, len(offsets_m), 16):  # 16 candidates at a time bound the memory
+        el = np.arctan2(points[None, :, 2] - offsets_m[i : i + 16, None], rho[None, :])
+        k = np.clip(np.searchsorted(beams_rad, el), 1, len(beams_rad) - 1)
+        d = np.minimum(np.abs(el - beams_rad[k - 1]), np.abs(el - beams_rad[k]))
+        out[i : i + 16] = (-np.expm1(-0.5 * (d / sigma_rad) ** 2)).mean(axis=1)
+    return out
+
+
+def fit_optical_centre(
+    points: np.ndarray,
+    elevations_deg: np.ndarray | tuple[float, ...],
+    search_m: tuple[float, float] = (-3.0, 3.0),
+    min_range_m: float = 2.0,
+    max_range_m: float = 40.0,
+    max_points: int = 60000,
+    seed: int = 0,
+) -> CentreFit:
+    """The height of a scan's optical centre above its points' origin, fitted to the beam table.
+
+    Seen from the optical centre every return lies on one beam's cone, so its elevation is one
+    of the table's; seen from a point ``dz`` below it, a return at horizontal distance ``rho``
+    appears ``~dz / rho`` radians higher. Candidate heights are scored by the mean soft distance
+    ``1 - exp(-d^2 / 2 sigma^2)`` of the elevations to the nearest beam: a 5 cm grid over
+    ``search_m`` at sigma = 0.2 deg (wide enough that the dense middle beams of a Pandar64 do
+    not make every height look good), then a 5 mm grid around its minimum at sigma = 0.1 deg.
+    All candidates are scored at once (no loop over points).
+
+    Only returns within ``min_range_m``..``max_range_m`` are used: near ones carry the signal
+    (the shift falls with range); the nearest are often the ego body.
+
+    Args:
+        points: (N, 3) float32/64, metres, in a frame with the sensor's axes (z along the spin
+            axis) whose origin may lie off the optical centre along z.
+        elevations_deg: the sensor's beam elevations (any order).
+        search_m: the range of heights searched.
+        min_range_m: nearer returns are ignored.
+        max_range_m: farther returns are ignored.
+        max_points: returns are subsampled (seeded) to this many.
+        seed: RNG seed of the subsample.
+
+    Returns:
+        The CentreFit; ``offset_m`` 0 when fewer than 100 returns are usable.
+    """
+    pts = np.asarray(points, np.float64)
+    r = np.linalg.norm(pts, axis=1)
+    pts = pts[(r >= min_range_m) & (r <= max_range_m)]
+    if len(pts) > max_points:
+        rng = np.random.default_rng(seed)
+        pts = pts[np.sort(rng.choice(len(pts), max_points, replace=False))]
+    if len(pts) < 100:
+        return CentreFit(0.0, float("nan"), float("nan"), len(pts))
+    beams = np.sort(np.radians(np.asarray(elevations_deg, np.float64)))
+    coarse = np.arange(search_m[0], search_m[1] + 0.025, 0.05)
+    best = coarse[int(np.argmin(_beam_residuals(pts, coarse, beams, math.radians(0.2))))]
+    fine = best + np.arange(-0.1, 0.1025, 0.005)
+    sigma = math.radians(0.1)
+    scores = _beam_residuals(pts, fine, beams, sigma)
+    i = int(np.argmin(scores))
+    at_origin = float(_beam_residuals(pts, np.zeros(1), beams, sigma)[0])
+    return CentreFit(round(float(fine[i]), 4), float(scores[i]), at_origin, len(pts))

@@ -17,14 +17,15 @@ a warning) and ``labels`` (False skips the label files). Format-specific ones: n
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import ClassVar, Protocol
 
+from adaptlps.preprocess.datasets import pandaset, semantickitti
 from adaptlps.preprocess.datasets.nuscenes import NuScenesReader
 from adaptlps.preprocess.datasets.pandaset import PandaSetReader
 from adaptlps.preprocess.datasets.semantickitti import SemanticKittiReader
-from adaptlps.shared.errors import ConfigError
+from adaptlps.shared.errors import ConfigError, DataError
 from adaptlps.shared.labels import LABEL_SPACES
 from adaptlps.shared.scan import Scan
 
@@ -57,6 +58,10 @@ class Reader(Protocol):
 
     def __iter__(self) -> Iterator[Scan]: ...
 
+    def input_files(self) -> list[Path]:
+        """The files the sequence is read from (labels included): its cache key covers them."""
+        ...
+
     @classmethod
     def sequences(cls, root: Path | str, split: str | list[str] = "all") -> list[str]:
         """The sequence names of a split that exist under ``root``."""
@@ -68,6 +73,24 @@ READERS: dict[str, type[Reader]] = {
     "nuscenes": NuScenesReader,
     "pandaset": PandaSetReader,
 }
+
+
+DEFAULT_SPLITS: dict[str, dict[str, str]] = {
+    "semantickitti": {"train": "train", "val": "valid"},  # official: 00-07, 09-10 / 08
+    "pandaset": {"train": "train", "val": "val"},  # labelled sequences, the last 20% validate
+    "nuscenes": {"train": "train", "val": "val"},  # the devkit's splits
+}
+"""The splits of a dataset entry that names none: the reader's official ones."""
+
+LABEL_CHECKS: dict[str, Callable[[Path, str], bool]] = {
+    "semantickitti": semantickitti.sequence_has_labels,
+    "pandaset": pandaset.sequence_has_labels,
+}
+"""``check(root, sequence)``: every scan of the sequence has labels. Formats without one
+(nuScenes: lidarseg is per sample, its reader reports what is missing) are not checked."""
+
+UNLABELLED_SPLIT = "test"
+"""The one split name that may hold sequences without labels."""
 
 
 def reader_class(format: str) -> type[Reader]:
@@ -115,7 +138,86 @@ def list_sequences(format: str, root: Path | str, split: str | list[str] = "all"
     return reader_class(format).sequences(Path(root), split)
 
 
+def resolve_splits(
+    format: str, root: Path | str, splits: dict[str, tuple[str, ...] | str], name: str = ""
+) -> dict[str, list[str]]:
+    """The sequences of each split of a dataset entry.
+
+    A split is a list of sequence names (all must exist), "all", "last" (the last sequence in
+    sorted order, when there are at least two), "rest" (every sequence no other split takes) or
+    a split name of the reader ("train", "valid", ...); no splits at all means the reader's
+    official ones (``DEFAULT_SPLITS``). Sequences without labels (``LABEL_CHECKS``: KITTI
+    11-21, PandaSet sequences without semseg) are never in a labelled split: "all", "last" and
+    "rest" pass them over, and a list or reader split that selects one is an error. Only a split
+    named "test" may hold them (and takes them all). Empty splits are left out.
+
+    Args:
+        format: a key of ``READERS``.
+        root: the dataset root folder.
+        splits: split name -> a tuple of names or a string (``DatasetConfig.splits``).
+        name: the dataset entry's name, for errors.
+
+    Returns:
+        split name -> sequence names, in the order of ``splits``.
+
+    Raises:
+        DataError: a missing sequence, a labelled split selecting a sequence without labels, or
+            no sequence in any split.
+        ConfigError: an unknown reader split, or a sequence in two splits.
+    """
+    where = f"dataset {name!r}" if name else f"{format} dataset"
+    splits = dict(splits) or dict(DEFAULT_SPLITS[format])
+
+    def listing(value):
+        try:
+            return list_sequences(format, root, value)
+        except DataError as e:
+            raise DataError(where, str(e)) from None
+
+    present = sorted(listing("all"))
+    check = LABEL_CHECKS.get(format)
+    unlabelled = {s for s in present if check is not None and not check(Path(root), s)}
+    candidates = {
+        split: present if split == UNLABELLED_SPLIT else [s for s in present if s not in unlabelled]
+        for split in splits
+    }
+    out: dict[str, list[str]] = {}
+    for split, value in splits.items():
+        if isinstance(value, tuple | list):
+            out[split] = listing(list(value))
+        elif value == "all":
+            out[split] = list(candidates[split])
+        elif value == "last":
+            out[split] = candidates[split][-1:] if len(candidates[split]) >= 2 else []
+        elif value != "rest":
+            out[split] = listing(value)
+    taken = {s for names in out.values() for s in names}
+    for split, value in splits.items():
+        if value == "rest":
+            out[split] = [s for s in candidates[split] if s not in taken]
+    out = {split: out[split] for split in splits if out.get(split)}
+    if not out:
+        raise DataError(where, f"no sequences under {root} in splits {splits}")
+    seen: dict[str, str] = {}
+    for split, names in out.items():
+        for s in names:
+            if s in seen:
+                raise ConfigError(
+                    f"[datasets.{name}.split] sequence {s!r} is in both {seen[s]!r} and {split!r}"
+                )
+            seen[s] = split
+            if s in unlabelled and split != UNLABELLED_SPLIT:
+                raise DataError(
+                    where,
+                    f"split {split!r} selects sequence {s!r}, which has no labels (only a "
+                    f"split named {UNLABELLED_SPLIT!r} may hold unlabelled sequences)",
+                )
+    return out
+
+
 __all__ = [
+    "DEFAULT_SPLITS",
+    "LABEL_CHECKS",
     "READERS",
     "NuScenesReader",
     "PandaSetReader",
@@ -124,4 +226,5 @@ __all__ = [
     "list_sequences",
     "open_reader",
     "reader_class",
+    "resolve_splits",
 ]

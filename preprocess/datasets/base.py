@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import warnings
 from collections.abc import Iterator
@@ -13,6 +14,7 @@ import numpy as np
 from adaptlps.shared.errors import DataError
 from adaptlps.shared.labels import LabelSpace
 from adaptlps.shared.scan import Scan
+from adaptlps.shared.store import TMP_MARK
 
 
 class SequenceReader:
@@ -30,6 +32,26 @@ class SequenceReader:
 
     def _read(self, index: int) -> Scan:  # pragma: no cover
         raise NotImplementedError
+
+    def input_files(self) -> list[Path]:
+        """The files the sequence is read from (its cache key is computed over them).
+
+        This default: every file under the sequence's own folder (``root/sequences/SEQ`` or
+        ``root/SEQ``), skipping zarr stores (ground truth, caches) and temporary folders.
+        Readers whose sequences share folders (nuScenes) list their files exactly.
+        """
+        for base in (self.root / "sequences" / self.sequence, self.root / self.sequence):
+            if base.is_dir():
+                break
+        else:
+            base = self.root
+        files = []
+        for dirpath, dirnames, filenames in os.walk(base):
+            dirnames[:] = sorted(
+                d for d in dirnames if not d.endswith(".zarr") and TMP_MARK not in d
+            )
+            files += [Path(dirpath) / name for name in sorted(filenames)]
+        return files
 
     def __getitem__(self, index: int) -> Scan:
         """The scan at ``index`` (negative indices count from the end), read from disk now."""

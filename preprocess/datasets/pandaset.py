@@ -10,8 +10,13 @@ Conversions at the boundary:
 - frame: points to the lidar frame p_s = R^T (p_w - t) (x right, y forward, z up), then to
   the common frame (x forward, y left) by ``T_COMMON_RIGHTFWD``; T_world_sensor = T_world_lidar
   @ T_COMMON_RIGHTFWD^-1. Without poses.json a frame cannot be put in the sensor frame at all,
-  so a missing poses.json is always an error. The pose's origin is NOT the optical centre (SPEC
-  1.2): heights estimated from these scans are relative to it.
+  so a missing poses.json is always an error.
+- optical centre: the pose's origin is NOT the lidar's optical centre (SPEC 1.2; on the real
+  seq 002 it lies ~0.2 m above the road, the centre ~1.55 m above it). The reader fits the
+  centre's height above the origin to the Pandar64 beam table (``fit_optical_centre``) once per
+  sequence, on its first frame, and puts the sensor frame's origin there, so that elevations,
+  nearest-beam rows and estimated mounting heights are the sensor's. ``optical_centre_m`` fixes
+  the height instead (0: the pose origin).
 - only the Pandar64 points (``d == 0``) by default (``lidar=1``: PandarGT, ``None``: both);
 - intensity / 255; semantic ids -> label space via labelmaps/pandaset.yaml;
 - instances from cuboids: a point gets a box's id when it lies inside the box AND its class
@@ -38,9 +43,11 @@ from adaptlps.preprocess.datasets.base import (
 )
 from adaptlps.preprocess.safe_pickle import read_dataframe
 from adaptlps.shared.errors import ConfigError, DataError
+from adaptlps.shared.estimation import fit_optical_centre
 from adaptlps.shared.geometry import T_COMMON_RIGHTFWD, inverse, make_pose, quat_to_rot
 from adaptlps.shared.labels import label_map
 from adaptlps.shared.scan import Scan
+from adaptlps.shared.sensors import preset
 
 FRAME_PERIOD_S = 0.1
 VALIDATION_SHARE = 0.2  # AdaptLPS: sequences sorted numerically, the last 20% validate
@@ -71,6 +78,17 @@ def read_poses(path: Path) -> np.ndarray:
     return np.asarray(poses).reshape(-1, 4, 4)
 
 
+def sequence_has_labels(root: Path | str, sequence: str) -> bool:
+    """True when every lidar frame of a sequence has its ``annotations/semseg`` file.
+
+    About a quarter of PandaSet's sequences have cuboids but no semseg.
+    """
+    folder = Path(root) / str(sequence)
+    frames = {p.name for p in (folder / "lidar").glob("*.pkl.gz")}
+    labels = {p.name for p in (folder / "annotations" / "semseg").glob("*.pkl.gz")}
+    return bool(frames) and frames <= labels
+
+
 class PandaSetReader(SequenceReader):
     """Frames of one PandaSet sequence, read lazily in order.
 
@@ -81,6 +99,8 @@ class PandaSetReader(SequenceReader):
         label_space: "challenge16" or "sem13".
         require_poses: accepted for the common interface; PandaSet always needs its poses.
         labels: read semseg and cuboids when they exist.
+        optical_centre_m: height of the optical centre above the pose origin (lidar z, metres);
+            None (default) fits it to the Pandar64 beam table on the sequence's first frame.
     """
 
     sensor = "pandar64"
@@ -94,11 +114,17 @@ class PandaSetReader(SequenceReader):
         label_space: str = "challenge16",
         require_poses: bool = False,
         labels: bool = True,
+        optical_centre_m: float | None = None,
     ):
         del require_poses  # poses are always required here
         self.root, self.sequence, self.lidar, self.labels = Path(root), str(sequence), lidar, labels
         if lidar not in (0, 1, None):
             raise ConfigError(f"PandaSet lidar must be 0, 1 or None, not {lidar!r}")
+        if optical_centre_m is not None and not isinstance(optical_centre_m, int | float):
+            raise ConfigError(
+                f"PandaSet optical_centre_m must be a number, not {optical_centre_m!r}"
+            )
+        self._centre_m = None if optical_centre_m is None else float(optical_centre_m)
         self.dir = self.root / self.sequence
         self.files = sorted((self.dir / "lidar").glob("*.pkl.gz"))
         if not self.files:
@@ -140,7 +166,17 @@ class PandaSetReader(SequenceReader):
             uuids.update(str(u) for u in boxes["uuid"])
         return {u: i + 1 for i, u in enumerate(sorted(uuids))}
 
-    def _read(self, index: int) -> Scan:
+    @property
+    def optical_centre_m(self) -> float:
+        """Height of the optical centre above the pose origin (fitted once, on frame 0)."""
+        if self._centre_m is None:
+            _, _, _, points = self._points(0)
+            table = preset("pandar64").elevations_deg
+            self._centre_m = fit_optical_centre(points, table, max_points=20000).offset_m
+        return self._centre_m
+
+    def _points(self, index: int):
+        """(frame DataFrame, row mask, world points, points in the pose frame's common axes)."""
         path, frame = self.files[index], self.frames[index]
         df = read_dataframe(path)
         _columns(df, path, ("x", "y", "z", "i", "d"))
@@ -150,6 +186,16 @@ class PandaSetReader(SequenceReader):
         T_world_lidar = self.poses[frame]
         lidar_pts = (world - T_world_lidar[:3, 3]) @ T_world_lidar[:3, :3]  # R^T (p - t)
         points = np.stack([lidar_pts[:, 1], -lidar_pts[:, 0], lidar_pts[:, 2]], axis=1)
+        return df, keep, world, points
+
+    def _read(self, index: int) -> Scan:
+        path, frame = self.files[index], self.frames[index]
+        df, keep, world, points = self._points(index)
+        # Origin at the optical centre: the centre is optical_centre_m up the lidar's z axis.
+        centre_m = self.optical_centre_m
+        points[:, 2] -= centre_m
+        T_world_sensor = self.poses[frame] @ _T_SENSOR_COMMON
+        T_world_sensor[:3, 3] += centre_m * T_world_sensor[:3, 2]
         intensity = np.clip(df["i"].to_numpy(np.float32)[keep] / 255.0, 0.0, 1.0)
         semantic = instance = moving = None
         seg_path = self._annotation("semseg", index)
@@ -173,7 +219,7 @@ class PandaSetReader(SequenceReader):
             instance,
             moving,
             None,
-            T_world_lidar @ _T_SENSOR_COMMON,
+            T_world_sensor,
             float(self.times[frame]),
             frame,
             str(path),
@@ -243,7 +289,8 @@ class PandaSetReader(SequenceReader):
 
         Args:
             root: the dataset root.
-            split: "all", "train" (the first 80%), "val" (the last 20%, AdaptLPS), or a list.
+            split: "all", "train" (the first 80% of the sequences with semseg), "val" (the
+                last 20% of them, AdaptLPS), "test" (the sequences without semseg) or a list.
         """
         root = Path(root)
         if not root.is_dir():
@@ -257,9 +304,12 @@ class PandaSetReader(SequenceReader):
             if missing:
                 raise DataError(root, f"no sequence(s) {missing}")
             return list(split)
-        n_val = int(round(VALIDATION_SHARE * len(present)))
-        splits = {"all": present, "train": present[: len(present) - n_val]}
-        splits["val"] = present[len(present) - n_val :]
+        # Train and val split only the labelled sequences; the rest is "test".
+        labelled = [s for s in present if sequence_has_labels(root, s)]
+        n_val = int(round(VALIDATION_SHARE * len(labelled)))
+        splits = {"all": present, "train": labelled[: len(labelled) - n_val]}
+        splits["val"] = labelled[len(labelled) - n_val :]
+        splits["test"] = [s for s in present if s not in set(labelled)]
         if split not in splits:
             raise ConfigError(f"unknown PandaSet split {split!r}; known: {sorted(splits)}")
         return splits[split]

@@ -15,6 +15,12 @@ Conversions at the boundary:
   the moving classes folded onto their static class (252 moving-car -> 10 car), which keeps an
   object's id when it starts or stops moving. Ids are unique and stable within a sequence but
   not dense (densifying would need every label file of the sequence read first).
+- rings: the scans are stored ring by ring from the top beam (SPEC 1.3), so ``ring`` comes from
+  scan unfolding (azimuth wraps in the stored order, ``unfold_scan_rows``), as 0 = the lowest
+  beam. Only when that finds the HDL-64E's 64 rings with elevations falling ring by ring;
+  otherwise (a reordered or cropped file) ``ring`` is None and rows come from the nearest beam.
+  On the real sample scans the unfolded rows fill 91.0% / 89.3% of a 64 x 1024 image where
+  nearest-beam rows fill 85.4% / 83.9%, and the two agree on only 47% / 39% of the points.
 
 A sequence without poses.txt/calib.txt (like the real sample scans) is read with identity poses
 and a warning, unless ``require_poses=True``, which refuses it.
@@ -34,6 +40,7 @@ from adaptlps.preprocess.datasets.base import (
     read_records,
 )
 from adaptlps.shared.errors import ConfigError, DataError
+from adaptlps.shared.estimation import unfold_scan_rows
 from adaptlps.shared.labels import label_map
 from adaptlps.shared.scan import Scan
 
@@ -44,6 +51,37 @@ SPLITS = {
 }
 SPLITS["val"] = SPLITS["valid"]
 FRAME_PERIOD_S = 0.1  # 10 Hz, used when times.txt is absent
+BEAMS = 64  # the HDL-64E's
+
+
+def unfolded_rings(points: np.ndarray, beams: int = BEAMS) -> np.ndarray | None:
+    """Ring index (0 = the lowest beam) of a scan in SemanticKITTI's point order, or None.
+
+    Scan unfolding (``unfold_scan_rows``) counts rings from the top beam; the result is kept
+    only when it finds exactly ``beams`` rings whose mean elevations fall strictly from ring to
+    ring (the stored order is intact), else None (use the nearest beam instead).
+
+    Args:
+        points: (N, 3) float32, sensor frame, in file order.
+        beams: the sensor's number of beams.
+
+    Returns:
+        (N,) int16 ring index, or None.
+    """
+    if len(points) < beams:
+        return None
+    top_first = unfold_scan_rows(points)
+    if int(top_first[-1]) + 1 != beams:  # the index never falls: the last point has the max
+        return None
+    r = np.linalg.norm(points, axis=1)
+    ok = r > 1.0
+    counts = np.bincount(top_first[ok], minlength=beams)
+    if (counts == 0).any():
+        return None
+    mean_sin = np.bincount(top_first[ok], points[ok, 2] / r[ok], minlength=beams) / counts
+    if not (np.diff(mean_sin) < 0).all():
+        return None
+    return (beams - 1 - top_first).astype(np.int16)
 
 
 def _sequences_dir(root: Path) -> Path:
@@ -84,6 +122,14 @@ def read_poses(poses_path: Path, calib_path: Path) -> np.ndarray:
     return np.linalg.inv(Tr) @ P @ Tr
 
 
+def sequence_has_labels(root: Path | str, sequence: str) -> bool:
+    """True when every scan of a sequence has its ``labels/XXXXXX.label`` (test: none do)."""
+    folder = _sequences_dir(Path(root)) / str(sequence)
+    scans = {p.stem for p in (folder / "velodyne").glob("*.bin")}
+    labels = {p.stem for p in (folder / "labels").glob("*.label")}
+    return bool(scans) and scans <= labels
+
+
 class SemanticKittiReader(SequenceReader):
     """Scans of one SemanticKITTI sequence, read lazily in order.
 
@@ -93,6 +139,8 @@ class SemanticKittiReader(SequenceReader):
         label_space: "challenge16" (the common space) or "sem13".
         require_poses: refuse a sequence without poses.txt/calib.txt instead of warning.
         labels: read the .label files when they exist.
+        unfold_rings: give each scan its rings from the stored point order when it allows it
+            (see ``unfolded_rings``); False: always None (nearest-beam rows).
     """
 
     sensor = "hdl64"
@@ -105,8 +153,10 @@ class SemanticKittiReader(SequenceReader):
         label_space: str = "challenge16",
         require_poses: bool = False,
         labels: bool = True,
+        unfold_rings: bool = True,
     ):
         self.root, self.sequence = Path(root), str(sequence)
+        self.unfold_rings = bool(unfold_rings)
         self.dir = _sequences_dir(self.root) / self.sequence
         self.files = sorted((self.dir / "velodyne").glob("*.bin"))
         if not self.files:
@@ -181,7 +231,7 @@ class SemanticKittiReader(SequenceReader):
             semantic,
             instance,
             moving,
-            None,
+            unfolded_rings(points) if self.unfold_rings else None,
             pose,
             float(self.times[frame]),
             frame,

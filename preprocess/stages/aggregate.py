@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import zarr
+from scipy.spatial import cKDTree
 
 from adaptlps.preprocess import kernels
 from adaptlps.preprocess.cache import StageOutput, StageSpec, cached_stage
@@ -34,10 +35,11 @@ from adaptlps.preprocess.config import MapConfig
 from adaptlps.preprocess.stages.common import Job, dynamic_mask, iter_scans
 from adaptlps.preprocess.stages.poses import pose_spec
 from adaptlps.shared.errors import DataError
+from adaptlps.shared.sensors import SensorModel
 from adaptlps.shared.store import TMP_MARK, create_array, open_store, write_array
 
 STAGE = "map"
-VERSION = 2
+VERSION = 3
 # Per-point values summed in a voxel: x, y, z offset from the voxel corner (metres), intensity.
 _F = 4
 # A tile not needed for this many scans is parked in the spill store.
@@ -57,6 +59,9 @@ class MapTile:
         instance: (M,) uint32 instance of the majority label.
         count: (M,) uint32 points aggregated.
         spacing: (M,) float32 local voxel spacing (median distance to the nearest voxels).
+        gap: (M,) float32 the largest gap around the voxel that its surfel must bridge (across
+            the source's rings on a sparse map; see ``kernels.voxel_normals``), or None (maps
+            written before it: the spacing).
     """
 
     ij: tuple[int, int]
@@ -67,6 +72,7 @@ class MapTile:
     instance: np.ndarray
     count: np.ndarray
     spacing: np.ndarray
+    gap: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.points)
@@ -154,6 +160,7 @@ def aggregate_static_map(
     min_range_m: float = 0.0,
     spill: MutableMapping | None = None,
     stats: dict | None = None,
+    source_sensor: SensorModel | None = None,
 ) -> Iterator[MapTile]:
     """Voxelise the static points of a sequence into tiles, yielding each finished tile.
 
@@ -165,6 +172,8 @@ def aggregate_static_map(
         min_range_m: points closer to their sensor are left out (ego returns).
         spill: where idle tiles are parked (a dict by default).
         stats: filled with counts (scans, points, voxels, tiles, parked tiles, peak entries).
+        source_sensor: the sensor that recorded the scans: its beam table sizes the surfels of
+            voxels whose neighbourhood leaves the gap to the next ring open (None: spacing).
 
     Yields:
         MapTile, each once, in a deterministic order.
@@ -197,7 +206,7 @@ def aggregate_static_map(
             table.merge(*spill.pop(tile))
         done.add(tile)
         if table.n:
-            return _finalize_tile(tile, table.entries(), cfg, positions)
+            return _finalize_tile(tile, table.entries(), cfg, positions, source_sensor)
         return None
 
     for i, scan in enumerate(scans):
@@ -257,7 +266,9 @@ def aggregate_static_map(
     )
 
 
-def _finalize_tile(tile, entries, cfg: MapConfig, positions: np.ndarray) -> MapTile:
+def _finalize_tile(
+    tile, entries, cfg: MapConfig, positions: np.ndarray, source_sensor=None
+) -> MapTile:
     kv, kp, count, sums = entries
     # Step 1: one voxel per key; the label is the panoptic id with most points.
     order = np.lexsort((kp, kv))
@@ -270,7 +281,7 @@ def _finalize_tile(tile, entries, cfg: MapConfig, positions: np.ndarray) -> MapT
     pts = ijk * cfg.voxel_m + total[order, :3] / c[:, None]
     intensity = (total[order, 3] / c).astype(np.float32)
     pan = pan[order]
-    normal, spacing = _normals(ijk, pts, cfg, positions)
+    normal, spacing, gap = _normals(ijk, pts, cfg, positions, source_sensor)
     return MapTile(
         tile,
         pts.astype(np.float32),
@@ -280,25 +291,73 @@ def _finalize_tile(tile, entries, cfg: MapConfig, positions: np.ndarray) -> MapT
         (pan >> 8).astype(np.uint32),
         cnt[order],
         spacing,
+        gap,
     )
 
 
-def _normals(ijk: np.ndarray, pts: np.ndarray, cfg: MapConfig, positions: np.ndarray):
-    """PCA normals over the neighbouring voxels, oriented towards the nearest sensor."""
-    # Neighbourhoods grow up to 5 cells (0.5 m at 10 cm voxels) where the map is sparse.
-    normal, spacing, count = kernels.voxel_normals(ijk, pts, cfg.normal_neighbours, 5)
-    spacing = np.where(np.isfinite(spacing), spacing, 5 * cfg.voxel_m).astype(np.float32)
-    # Orientation (only the sign; surfels are two-sided): towards the sensor position nearest
-    # the tile's centre; too few neighbours: face that sensor.
-    centre = pts.mean(axis=0)
-    sensor = positions[int(np.argmin(((positions - centre) ** 2).sum(axis=1)))]
-    view = sensor - pts
-    view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-9)
-    few = count < 3
-    normal[few] = view[few]
+# Largest neighbourhood of the normals, in voxels (0.5 m at 10 cm voxels).
+NORMAL_RADIUS = 5
+# The smallest |cos(incidence)| the across-beam footprint divides by (grazing: ~84 deg).
+MIN_FOOTPRINT_COS = 0.1
+
+
+def beam_gap_rad(elevation_rad: np.ndarray, elevations_deg) -> np.ndarray:
+    """The source sensor's angle between neighbouring beams at each elevation (radians).
+
+    Args:
+        elevation_rad: (M,) elevations of the rays, sensor frame.
+        elevations_deg: the sensor's beam table (top first).
+
+    Returns:
+        (M,) float64: the gap of the beam pair around each elevation (the nearest pair's
+        outside the table; a one-beam sensor: 2 degrees).
+    """
+    el = np.radians(np.sort(np.asarray(elevations_deg, np.float64)))
+    if len(el) < 2:
+        return np.full(len(elevation_rad), np.radians(2.0))
+    gaps = np.diff(el)
+    mids = 0.5 * (el[1:] + el[:-1])
+    return np.interp(np.asarray(elevation_rad, np.float64), mids, gaps)
+
+
+def _normals(
+    ijk: np.ndarray, pts: np.ndarray, cfg: MapConfig, positions: np.ndarray, source_sensor=None
+):
+    """PCA normals, spacing and covering gap of the voxels; normals face the nearest sensor.
+
+    Where the neighbourhood says nothing about the surface (fewer than 3 voxels, or one line
+    of voxels: a ring of a sparse map with the next ring out of reach) the surfel faces the
+    nearest sensor position instead (a splat: it covers the same solid angle whatever the
+    surface's tilt), and its gap is the across-beam footprint of the source sensor there:
+    ``r * beam_gap / |cos(incidence)|``, the distance between two of the sensor's rings on the
+    surface. Voxels whose sectors are not filled (``kernels.voxel_normals``) take that
+    footprint too; without a source sensor they keep the spacing.
+    """
+    normal, spacing, count, gap, linear = kernels.voxel_normals(
+        ijk, pts, cfg.normal_neighbours, NORMAL_RADIUS
+    )
+    spacing = np.where(np.isfinite(spacing), spacing, NORMAL_RADIUS * cfg.voxel_m)
+    # The sensor position nearest each voxel: the view that saw it best (likely, not surely:
+    # occlusion is not known here). Sign only for oriented normals (surfels are two-sided).
+    _, nearest = cKDTree(positions).query(pts)
+    view = positions[nearest] - pts
+    rng = np.maximum(np.linalg.norm(view, axis=1), 1e-9)
+    view /= rng[:, None]
+    normal[linear] = view[linear]
     flip = (normal * view).sum(axis=1) < 0
     normal[flip] *= -1
-    return normal.astype(np.float32), spacing
+    open_gap = ~np.isfinite(gap)
+    if source_sensor is not None:
+        # Elevation of the ray from the sensor to the voxel (level sensor frame: tilts of a few
+        # degrees move the beam table by less than a beam gap).
+        el = np.arcsin(np.clip(-view[:, 2], -1.0, 1.0))
+        cos_i = np.maximum(np.abs((normal * view).sum(axis=1)), MIN_FOOTPRINT_COS)
+        footprint = rng * beam_gap_rad(el, source_sensor.elevations_deg) / cos_i
+        gap = np.where(open_gap, footprint, gap)
+    else:
+        gap = np.where(open_gap, spacing, gap)
+    gap = np.maximum(gap, spacing)
+    return normal.astype(np.float32), spacing.astype(np.float32), gap.astype(np.float32)
 
 
 # --- the cached wrapper --------------------------------------------------------------------------
@@ -361,8 +420,13 @@ def map_spec(job: Job) -> StageSpec:
         job.path(STAGE),
         STAGE,
         VERSION,
-        {"map": job.stages.map, "min_range_m": _min_range(job)},
-        {"data": job.fingerprint, "pose": pose_spec(job).key},
+        {
+            "map": job.stages.map,
+            "min_range_m": _min_range(job),
+            # Its beam table sizes the surfels of sparse stretches (the voxels' ``gap``).
+            "source_sensor": job.dataset.sensor.to_dict(),
+        },
+        {"data": job.data_key, "pose": pose_spec(job).key},
     )
 
 
@@ -379,6 +443,7 @@ TILE_FIELDS = (
     ("instance", np.uint32, None),
     ("count", np.uint32, None),
     ("spacing", np.float32, None),
+    ("gap", np.float32, None),
 )
 _ROWS_PER_CHUNK = 1 << 17
 
@@ -391,6 +456,7 @@ def write_static_map(
     cfg: MapConfig,
     min_range_m: float,
     spill_dir: Path,
+    source_sensor: SensorModel | None = None,
 ) -> dict:
     """Aggregate a sequence's static points and write the map's arrays into ``group``.
 
@@ -419,7 +485,9 @@ def write_static_map(
         buffer.clear()
 
     try:
-        for tile in aggregate_static_map(scans, positions, cfg, min_range_m, spill, stats):
+        for tile in aggregate_static_map(
+            scans, positions, cfg, min_range_m, spill, stats, source_sensor
+        ):
             buffer.append(tile)
             tiles.append(tile.ij)
             counts.append(len(tile))
@@ -479,7 +547,14 @@ def run_map(job: Job) -> StageOutput:
             f"{spec.path.name}{TMP_MARK}spill-{uuid.uuid4().hex[:8]}"
         )
         return write_static_map(
-            group, scans(), T_map[:, :3, 3], origin, cfg, _min_range(job), spill
+            group,
+            scans(),
+            T_map[:, :3, 3],
+            origin,
+            cfg,
+            _min_range(job),
+            spill,
+            job.dataset.sensor,
         )
 
     return cached_stage(spec, compute)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import hashlib
 import os
 import warnings
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
@@ -25,7 +25,13 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from adaptlps.preprocess.cache import StageOutput, StageSpec, cached_stage, remove_parts
+from adaptlps.preprocess.cache import (
+    StageOutput,
+    StageSpec,
+    cached_stage,
+    remove_parts,
+    stage_key,
+)
 from adaptlps.preprocess.config import DatasetConfig, StageConfigs
 from adaptlps.shared.errors import AdaptLPSError, DataError
 from adaptlps.shared.labels import label_space
@@ -50,12 +56,16 @@ class Target:
         pose_corrected: True: the virtual sensor is placed relative to the source's corrected
             (level, canonical-height) frame; False: it sits exactly at the source sensor's pose.
         canonical_height_m: height of the corrected frame above the road (pose.target_height_m).
+        return_keep: the target's return model, keep probability per (row, column bin), rounded
+            (``stages.returns``); None: virtual scans stay ideal. It travels with the target
+            (a few kB) so that it reaches every worker and enters the raycast key.
     """
 
     dataset: str
     sensor: SensorModel
     pose_corrected: bool = True
     canonical_height_m: float = 1.75
+    return_keep: tuple[tuple[float, ...], ...] | None = None
 
     @property
     def suffix(self) -> str:
@@ -79,6 +89,7 @@ class Target:
             "sensor": self.sensor.to_dict(),
             "pose_corrected": self.pose_corrected,
             "canonical_height_m": self.canonical_height_m,
+            "return_keep": self.return_keep,
         }
 
 
@@ -118,6 +129,25 @@ class Job:
         """The [start, stop) scan ranges of the chunked stages."""
         c = self.chunk_scans
         return [(s, min(s + c, self.n_scans)) for s in range(0, self.n_scans, c)]
+
+    @property
+    def data_key(self) -> str:
+        """The key of what the reader yields: the files' fingerprint and how they are read.
+
+        Reader options (nuScenes ``sweeps`` and ``version``, PandaSet ``lidar``, ...), the format
+        and the label space change the scans as much as the files do; every stage's ``data``
+        input is this key, not the bare fingerprint.
+        """
+        return stage_key(
+            "data",
+            1,
+            {
+                "format": self.dataset.format,
+                "label_space": self.dataset.label_space,
+                "options": dict(self.dataset.options),
+            },
+            {"files": self.fingerprint},
+        )
 
     def with_target(self, target: Target) -> Job:
         """A copy for the virtual-scan stages of ``target``."""
@@ -195,7 +225,19 @@ def dynamic_mask(scan: Scan, mode: str, space_name: str) -> np.ndarray:
         scan: a labelled scan.
         mode: "moving" (the moving flag; scans without one: every thing instance) or "things".
         space_name: the scan's label space.
+
+    Raises:
+        DataError: the scan has semantic labels but no instance ids (nuScenes lidarseg without
+            the panoptic expansion and without sample_annotation boxes): the map and the meshes
+            are built per instance.
     """
+    if scan.instance is None:
+        raise DataError(
+            scan.source or f"frame {scan.frame}",
+            "semantic labels without instance ids; the static map and the dynamic meshes need "
+            "instances (nuScenes: add the panoptic expansion, panoptic/<version>/ and "
+            "panoptic.json, or the sample_annotation/instance tables to derive them from boxes)",
+        )
     things = label_space(space_name).thing_mask()[scan.semantic] & (scan.instance > 0)
     if mode == "things" or scan.moving is None:
         return things
@@ -205,29 +247,48 @@ def dynamic_mask(scan: Scan, mode: str, space_name: str) -> np.ndarray:
 # --- fingerprints --------------------------------------------------------------------------------
 
 
-@lru_cache(maxsize=64)
-def fingerprint_files(root: str, sequence: str) -> str:
+def fingerprint_files(root: str, sequence: str, files: Iterable[str | Path] | None = None) -> str:
     """A key of a sequence's input files: sha256 over (path, size, mtime) of each file.
 
-    The files are those under the sequence's own folder (``root/sequences/SEQ`` or ``root/SEQ``)
-    when there is one, else under the whole root (nuScenes keeps a scene's files in shared
-    folders). Zarr stores (ground truth, caches) inside the root are skipped.
+    Args:
+        root: the dataset root (its resolved path is part of the key; the files' paths are
+            hashed relative to it).
+        sequence: the sequence name.
+        files: exactly the files the sequence is read from (``reader.input_files()``); only
+            these are stat-ed, so files added elsewhere under the root leave the key alone. A
+            listed file that is missing is hashed as missing (the reader reports it when read).
+            None: every file under the sequence's folder (``root/sequences/SEQ`` or
+            ``root/SEQ``), else under the whole root, as the readers' default
+            ``input_files`` lists them.
     """
+    if files is None:
+        files = _walk_files(root, sequence)
+    base = Path(root)
+    h = hashlib.sha256()
+    h.update(str(base.resolve()).encode())
+    h.update(sequence.encode())
+    for p in sorted({os.fspath(f) for f in files}):
+        try:
+            st = os.stat(p)
+            stamp = f"{st.st_size}\0{st.st_mtime_ns}"
+        except FileNotFoundError:
+            stamp = "missing"
+        h.update(f"{os.path.relpath(p, base)}\0{stamp}\n".encode())
+    return h.hexdigest()
+
+
+@lru_cache(maxsize=64)
+def _walk_files(root: str, sequence: str) -> tuple[str, ...]:
     base = Path(root)
     for candidate in (base / "sequences" / sequence, base / sequence):
         if candidate.is_dir():
             base = candidate
             break
-    h = hashlib.sha256()
-    h.update(str(Path(root).resolve()).encode())
-    h.update(sequence.encode())
+    out = []
     for dirpath, dirnames, filenames in os.walk(base):
         dirnames[:] = sorted(d for d in dirnames if not d.endswith(".zarr") and TMP_MARK not in d)
-        for name in sorted(filenames):
-            p = os.path.join(dirpath, name)
-            st = os.stat(p)
-            h.update(f"{os.path.relpath(p, base)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
-    return h.hexdigest()
+        out += [os.path.join(dirpath, name) for name in sorted(filenames)]
+    return tuple(out)
 
 
 # --- chunked stages ------------------------------------------------------------------------------

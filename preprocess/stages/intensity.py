@@ -115,7 +115,7 @@ def intensity_spec(job: Job) -> StageSpec:
             "chunk_scans": job.chunk_scans,
             "source_sensor": job.dataset.sensor.to_dict(),
         },
-        {"data": job.fingerprint, "raycast": raycast_spec(job).key, "mesh": mesh_spec(job).key},
+        {"data": job.data_key, "raycast": raycast_spec(job).key, "mesh": mesh_spec(job).key},
     )
 
 

@@ -223,8 +223,10 @@ def mesh_spec(job: Job) -> StageSpec:
             "mesh": job.stages.mesh,
             "dynamic": job.stages.map.dynamic,
             "chunk_scans": job.chunk_scans,
+            # The assembled stage holds every chunk: a sequence that grew needs a new one.
+            "n_scans": job.n_scans,
         },
-        {"data": job.fingerprint},
+        {"data": job.data_key},
     )
 
 

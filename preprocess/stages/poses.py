@@ -195,7 +195,7 @@ def pose_spec(job: Job) -> StageSpec:
         STAGE,
         VERSION,
         {"pose": job.stages.pose, "chunk_scans": job.chunk_scans, "n_scans": job.n_scans},
-        {"data": job.fingerprint},
+        {"data": job.data_key},
     )
 
 

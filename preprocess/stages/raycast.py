@@ -9,7 +9,9 @@ pixel into
 - the scan's dynamic-instance meshes (a small scene per scan).
 
 The nearest hit wins and carries the semantic and instance label (and the surface intensity) of
-what it hit.
+what it hit. With the target's return model (``Target.return_keep``, see ``stages.returns``)
+the returns its sensor would not record (ego body, dark road) are then dropped, seeded per
+frame.
 
 Scans share a scene: the trajectory is cut into ``scene_block_m`` squares, and the scans whose
 sensor lies in one square cast into one scene made of every map tile within the sensor's
@@ -43,12 +45,13 @@ from adaptlps.preprocess.stages.common import (
 )
 from adaptlps.preprocess.stages.mesh import DynamicMeshes, mesh_spec, meshes_of_scan
 from adaptlps.preprocess.stages.poses import pose_spec
-from adaptlps.shared.labels import CHALLENGE16
+from adaptlps.preprocess.stages.returns import apply_return_model
+from adaptlps.shared.labels import label_space
 from adaptlps.shared.sensors import SensorModel
 from adaptlps.shared.store import open_store, write_array
 
 STAGE = "raycast"
-VERSION = 1
+VERSION = 2
 
 MISS, STATIC, DYNAMIC = 0, 1, 2
 
@@ -173,18 +176,27 @@ def surfel_mesh(
     return corners.reshape(-1, 3), tri.astype(np.int32)
 
 
-def surfel_half_size(tile: MapTile, cfg: RaycastConfig, voxel_m: float) -> np.ndarray:
+def surfel_half_size(
+    tile: MapTile, cfg: RaycastConfig, voxel_m: float, space: str = "challenge16"
+) -> np.ndarray:
     """Half edge of each surfel of a tile.
 
-    ``surfel_scale * spacing`` within [surfel_min_m, surfel_max_m]; times
-    ``thing_surfel_factor`` on thing classes: a surfel overhangs a silhouette by up to its half
-    size, and objects, near and densely sampled, are where that costs the most pixels. (Shrinking
-    boundary surfels instead, found by one-sided neighbourhoods, opened more holes in sparse
-    surfaces than it closed silhouettes: IoU -0.025 on the demo world.)
+    ``surfel_scale * max(spacing, gap)`` within [surfel_min_m, surfel_max_m]: ``gap`` is the
+    largest gap around the voxel (across the source's rings where the map is one scan deep, see
+    ``aggregate._normals``), which the surfel must bridge; ``spacing`` (the nearest voxels,
+    along a ring) alone left 28-36 % of a single KITTI scan's HDL-32E pixels empty. Times
+    ``thing_surfel_factor`` on thing classes of the map's label space ``space``: a surfel
+    overhangs a silhouette by up to its half size, and objects, near and densely sampled, are
+    where that costs the most pixels. (Shrinking boundary surfels instead, found by one-sided
+    neighbourhoods, opened more holes in sparse surfaces than it closed silhouettes: IoU -0.025
+    on the demo world.)
     """
     lo = cfg.surfel_min_m if cfg.surfel_min_m is not None else 0.75 * voxel_m
-    h = np.clip(cfg.surfel_scale * np.asarray(tile.spacing, np.float32), lo, cfg.surfel_max_m)
-    things = CHALLENGE16.thing_mask()[np.asarray(tile.semantic)]
+    size = np.asarray(tile.spacing, np.float32)
+    if tile.gap is not None:
+        size = np.maximum(size, np.asarray(tile.gap, np.float32))
+    h = np.clip(cfg.surfel_scale * size, lo, cfg.surfel_max_m)
+    things = label_space(space).thing_mask()[np.asarray(tile.semantic)]
     return np.where(things, h * np.float32(cfg.thing_surfel_factor), h).astype(np.float32)
 
 
@@ -207,14 +219,22 @@ class StaticScene:
 
     @classmethod
     def from_tiles(
-        cls, tiles: list[MapTile], cfg: RaycastConfig, voxel_m: float, ids=()
+        cls,
+        tiles: list[MapTile],
+        cfg: RaycastConfig,
+        voxel_m: float,
+        ids=(),
+        space: str = "challenge16",
     ) -> StaticScene:
-        """Build one surfel scene of several map tiles."""
+        """Build one surfel scene of several map tiles (``space``: the map's label space)."""
         verts, tris, sem, inst, inten = [], [], [], [], []
         base = 0
         for tile in tiles:
             v, f = surfel_mesh(
-                tile.points, tile.normal, surfel_half_size(tile, cfg, voxel_m), cfg.surfel_shape
+                tile.points,
+                tile.normal,
+                surfel_half_size(tile, cfg, voxel_m, space),
+                cfg.surfel_shape,
             )
             verts.append(v)
             tris.append(f + base)
@@ -485,6 +505,9 @@ def _compute_part(job: Job, start: int, stop: int):
         voxel_m = float(static_map.group.attrs["voxel_m"])
         map_key = map_spec(job).key
         n = stop - start
+        target = job.require_target()
+        keep = None if target.return_keep is None else np.asarray(target.return_keep)
+        frames = pose["frame"][:]
         # The chunk's images are kept in memory and written once (one zarr call per array).
         out = {
             "range": np.zeros((n, H, W), np.float32),
@@ -506,10 +529,14 @@ def _compute_part(job: Job, start: int, stop: int):
                 ids = tiles_for_block(
                     static_map, block, cfg.scene_block_m, sensor.max_range_m + cfg.surfel_max_m
                 )
-                return StaticScene.from_tiles([static_map.tile(t) for t in ids], cfg, voxel_m, ids)
+                return StaticScene.from_tiles(
+                    [static_map.tile(t) for t in ids], cfg, voxel_m, ids, job.dataset.label_space
+                )
 
             static = _SCENES.get((map_key, cfg, sensor.max_range_m, block), build)
             vs = raycast_scan(static, meshes_of_scan(meshes, i), sensor, T_mv, T_ms, cfg.backend)
+            if keep is not None:
+                vs = apply_return_model(vs, keep, cfg.seed, int(frames[i]))
             out["range"][k] = vs.range_m
             out["semantic"][k] = vs.semantic
             out["instance"][k] = vs.instance

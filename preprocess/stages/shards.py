@@ -165,7 +165,7 @@ def shard_spec(sj: ShardJob) -> StageSpec:
         if sj.role == "virtual":
             inputs[job.sequence] = raycast_spec(job).key + ":" + intensity_spec(job).key
         else:
-            inputs[job.sequence] = job.fingerprint + (
+            inputs[job.sequence] = job.data_key + (
                 ":" + pose_spec(job).key if sj.pose_corrected else ""
             )
     return StageSpec(
@@ -248,7 +248,11 @@ def _images(sj: ShardJob, job: Job):
 
 
 def target_for(
-    dataset: DatasetConfig, mounting: dict | None, stages: StageConfigs, pose_corrected: bool
+    dataset: DatasetConfig,
+    mounting: dict | None,
+    stages: StageConfigs,
+    pose_corrected: bool,
+    return_keep=None,
 ) -> Target:
     """The virtual sensor for a target dataset: its sensor, mounted as ``raycast`` says.
 
@@ -257,6 +261,7 @@ def target_for(
         mounting: its mounting estimate (``poses.mounting_estimate``), or None.
         stages: the stage parameters (raycast.target_height_m / target_tilt).
         pose_corrected: the virtual-scan variant.
+        return_keep: (H, B) keep probability of the target's return model, or None.
     """
     cfg = stages.raycast
     sensor = dataset.sensor
@@ -270,6 +275,10 @@ def target_for(
         changes["pitch_deg"] = round(float(mounting["pitch_deg"]), 4)
     elif cfg.target_tilt == "level":
         changes["roll_deg"] = changes["pitch_deg"] = 0.0
+    keep = None
+    if return_keep is not None:
+        # Rounded: the table enters the raycast key, which must not move with float noise.
+        keep = tuple(tuple(round(float(v), 4) for v in row) for row in np.asarray(return_keep))
     return Target(
-        dataset.name, sensor.with_(**changes), pose_corrected, stages.pose.target_height_m
+        dataset.name, sensor.with_(**changes), pose_corrected, stages.pose.target_height_m, keep
     )

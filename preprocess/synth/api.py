@@ -288,9 +288,12 @@ def generate_dataset(
                 _, inst, mov = scan_labels(world, scan)
                 counts.append(int(scan.valid.sum()))
                 t1 = time.perf_counter()
+                # nuScenes: boxes out to the range plus the largest half-diagonal, so every
+                # recorded thing point has its object's box.
+                reach_m = spec.sensor.max_range_m + (10.0 if format == "nuscenes" else 0.0)
                 cuboids = (
-                    frame_cuboids(world, t, T_sensor, spec.sensor.max_range_m)
-                    if format == "pandaset"
+                    frame_cuboids(world, t, T_sensor, reach_m)
+                    if format in ("pandaset", "nuscenes")
                     else []
                 )
                 writer.write_frame(FrameRecord(f, t, T_ego, scan, inst, mov, cuboids))

@@ -15,7 +15,13 @@ records then depends on:
   where R10 is the range at which a 10 % Lambertian target is detected half the time;
 - intensity: rho cos(i)^a times a range falloff 1 / (1 + (r / r_f)^p), through the sensor's
   calibration curve gain * x^gamma, with multiplicative noise and quantisation (KITTI floats in
-  steps of 0.01, nuScenes and PandaSet integers 0-255).
+  steps of 0.01, nuScenes and PandaSet integers 0-255). Recorded returns also carry a material
+  spread: the intensity times exp(s z - s^2 / 2), z ~ N(0, 1), s = the sensor's
+  ``material_spread`` times the class's ``MATERIAL_SPREAD`` (mean-preserving; real surfaces of
+  one class differ in paint, wear, wetness far more than one reflectivity per object says);
+- the ego body: a box (``EgoBody``) below the sensor, the vehicle's roof and bonnet, blocks the
+  rays that meet it: no return, in ideal and recorded scans alike (the real nuScenes keyframe
+  fills its lowest ring to 18 %).
 
 Ego motion within one sweep is ignored: every ray of a sweep leaves from the pose of the frame
 (a rolling-shutter skew of up to v / f, e.g. 0.8 m at 8 m/s and 10 Hz, is not simulated).
@@ -33,7 +39,7 @@ import numba
 import numpy as np
 from embreex import mesh_construction, rtcore_scene
 
-from adaptlps.preprocess.synth.classes import FINE
+from adaptlps.preprocess.synth.classes import FINE, FINE_CLASSES
 from adaptlps.shared.errors import ConfigError
 from adaptlps.shared.sensors import PRESETS, SensorModel
 
@@ -75,6 +81,77 @@ class IntensityModel:
 
 
 @dataclass(frozen=True)
+class EgoBody:
+    """The vehicle below a roof sensor: a box in the (level) sensor frame, down to the ground.
+
+    The sensor sits above the box's top face: a ray that reaches the top face within the box's
+    footprint is blocked. Only the top face matters (a ray that passes its edge goes on outside
+    the footprint), so the box is given by it.
+
+    Attributes:
+        front_m, back_m: extent of the footprint ahead of (+x) and behind (-x) the sensor.
+        half_width_m: half its width (y).
+        drop_m: depth of the top face below the sensor's optical centre.
+    """
+
+    front_m: float
+    back_m: float
+    half_width_m: float
+    drop_m: float
+
+    def entry_distance(self, directions: np.ndarray, ground_m: float) -> np.ndarray:
+        """(N,) float32 distance along each ray (sensor frame) to the box, inf where it misses.
+
+        Args:
+            directions: (N, 3) unit rays from the optical centre, sensor frame.
+            ground_m: the box reaches down to this depth below the sensor.
+        """
+        d = np.asarray(directions, np.float32)
+        lo = np.array([-self.back_m, -self.half_width_m, -ground_m], np.float32)
+        hi = np.array([self.front_m, self.half_width_m, -self.drop_m], np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0, t1 = lo / d, hi / d
+        t_near = np.nanmax(np.minimum(t0, t1), axis=1)
+        t_far = np.nanmin(np.maximum(t0, t1), axis=1)
+        # The origin lies outside the box (above it), so a hit enters at t_near > 0.
+        hit = (t_near <= t_far) & (t_near > 0)
+        return np.where(hit, t_near, np.inf).astype(np.float32)
+
+
+# Material spread per fine class (log-space std of a recorded return's intensity, before the
+# sensor's factor): fitted to the real SemanticKITTI scan (seq 00 frame 0), whose per-class
+# coefficient of variation is road 0.53, sidewalk 0.27, terrain 0.37, building+fence+pole
+# (manmade) 0.38, vegetation 0.40, car 1.26, against 0.19, 0.12, 0.14, 0.23, 0.15, 0.47 of the
+# world without it: the spread adds the difference in quadrature. Classes not listed: 0.3.
+MATERIAL_SPREAD = {
+    "road": 0.5,
+    "lane_marking": 0.3,
+    "parking": 0.5,
+    "sidewalk": 0.25,
+    "other_ground": 0.3,
+    "terrain": 0.35,
+    "building": 0.3,
+    "fence": 0.35,
+    "wall": 0.3,
+    "pole": 0.3,
+    "sign_pole": 0.3,
+    "traffic_sign": 0.2,
+    "vegetation": 0.37,
+    "trunk": 0.3,
+    "car": 0.6,
+    "truck": 0.5,
+    "bus": 0.5,
+    "trailer": 0.5,
+    "construction_vehicle": 0.5,
+}
+
+
+def material_spread_table(factor: float) -> np.ndarray:
+    """(fine classes,) float32: the log-space intensity spread of each fine class."""
+    return np.array([factor * MATERIAL_SPREAD.get(c.name, 0.3) for c in FINE_CLASSES], np.float32)
+
+
+@dataclass(frozen=True)
 class LidarSpec:
     """Everything the simulation needs to know about a sensor beyond its SensorModel.
 
@@ -88,6 +165,8 @@ class LidarSpec:
         grazing_cos: below this cos(incidence) returns fade out linearly to 0 at 0.2 of it.
         vegetation_scatter_m: mean penetration depth of returns from vegetation.
         intensity: the intensity model.
+        material_spread: the sensor's factor on ``MATERIAL_SPREAD`` (0: none).
+        ego_body: the vehicle below the sensor (None: nothing blocks the rays).
     """
 
     sensor: SensorModel
@@ -99,8 +178,17 @@ class LidarSpec:
     grazing_cos: float = 0.02
     vegetation_scatter_m: float = 0.12
     intensity: IntensityModel = field(default_factory=IntensityModel)
+    material_spread: float = 0.0
+    ego_body: EgoBody | None = None
 
     def __post_init__(self):
+        if isinstance(self.ego_body, dict | list | tuple):
+            # From a [synth] table: {front_m, back_m, half_width_m, drop_m} or the four numbers.
+            body = self.ego_body
+            body = EgoBody(**body) if isinstance(body, dict) else EgoBody(*map(float, body))
+            object.__setattr__(self, "ego_body", body)
+        if self.material_spread < 0:
+            raise ConfigError(f"sensor {self.sensor.name!r}: material_spread must be >= 0")
         if self.azimuth_steps < 8:
             raise ConfigError(f"sensor {self.sensor.name!r}: azimuth_steps must be >= 8")
         offs = self.beam_azimuth_offsets_deg
@@ -158,6 +246,10 @@ _NATIVE: dict[str, dict] = {
         random_drop=0.01,
         range_at_10pct_m=50.0,  # HDL-64E S2: 50 m on pavement, 120 m on cars / foliage
         intensity=IntensityModel(0.3, 45.0, 3.0, 0.64, 0.35, 0.08, 0.01),
+        material_spread=0.9,
+        # Fitted to the lowest rows' fill of the real scan (seq 00 frame 0, nearest-beam rows:
+        # 0.39-0.6 filled): the Passat's roof 0.5 m below the sensor. [approximate]
+        ego_body=EgoBody(front_m=0.6, back_m=1.3, half_width_m=1.1, drop_m=0.5),
     ),
     "hdl32": dict(
         azimuth_steps=1084,  # nuScenes: 1,084 columns of 32 points per sweep (20 Hz)
@@ -165,6 +257,12 @@ _NATIVE: dict[str, dict] = {
         random_drop=0.02,
         range_at_10pct_m=40.0,
         intensity=IntensityModel(0.5, 30.0, 1.5, 0.3, 0.7, 0.10, 1.0 / 255.0),
+        # The real keyframe's intensity std is 0.080 (mean 0.074); without the spread 0.034.
+        material_spread=2.4,
+        # Fitted to the fill of rings 0-8 of the real keyframe (0.18, 0.29, 0.40, 0.48, 0.52,
+        # 0.61, 0.69, 0.85, 0.95), less the world's own misses: the Zoe's roof 0.5 m below
+        # LIDAR_TOP, 1.5 m wide.
+        ego_body=EgoBody(front_m=0.9, back_m=1.2, half_width_m=0.75, drop_m=0.5),
     ),
     "pandar64": dict(
         azimuth_steps=1800,  # 0.2 deg at 10 Hz
@@ -173,6 +271,12 @@ _NATIVE: dict[str, dict] = {
         random_drop=0.01,
         range_at_10pct_m=110.0,  # spec: 200 m at 10 %; derated for the whole field of view
         intensity=IntensityModel(0.8, 60.0, 2.0, 0.17, 0.55, 0.10, 1.0 / 255.0),
+        # PandaSet 002/00: per-class coefficient of variation road 0.82, manmade 0.97,
+        # vegetation 0.67.
+        material_spread=2.0,
+        # The Pacifica's roof below the Pandar64 mast. [unsure: not fitted; the fixture's rows
+        # are off while its pose origin is not the optical centre]
+        ego_body=EgoBody(front_m=1.0, back_m=1.6, half_width_m=0.9, drop_m=0.45),
     ),
 }
 
@@ -183,6 +287,8 @@ SYNTH_KEYS = (
     "range_at_10pct_m",
     "grazing_cos",
     "vegetation_scatter_m",
+    "material_spread",
+    "ego_body",
 )
 
 
@@ -207,7 +313,12 @@ def lidar_spec(sensor: SensorModel, **overrides) -> LidarSpec:
             base.pop("beam_azimuth_offsets_deg")
     else:
         like = "hdl32" if sensor.intensity_scale > 1.0 else "hdl64"
-        base = {k: v for k, v in _NATIVE[like].items() if k != "beam_azimuth_offsets_deg"}
+        # A custom sensor sits on another vehicle: no ego body unless its [synth] table has one.
+        base = {
+            k: v
+            for k, v in _NATIVE[like].items()
+            if k not in ("beam_azimuth_offsets_deg", "ego_body")
+        }
         base["azimuth_steps"] = 2 * sensor.width
     unknown = set(overrides) - {f for f in LidarSpec.__dataclass_fields__ if f != "sensor"}
     if unknown:
@@ -453,14 +564,14 @@ def _detect(refl, cos, r, r10, graze, out):
 
 
 @numba.njit(cache=True, nogil=True)
-def _finish(hits, limits, rand, drop, intensity, veg_class, out):
+def _finish(hits, limits, rand, drop, intensity, veg_class, spread, out):
     # One pass per ray: range limits, (recorded only) noise, vegetation penetration and the ray
     # drops, then the intensity model and quantisation. ``rand`` is empty for an ideal scan.
     rng_m, fine, refl, obj, cos = hits
     min_r, max_r = limits
     random_drop, r10, graze = drop
     ia, fr, fp, gain, gamma, step = intensity
-    noise, depth, u_drop, u_det, i_noise = rand
+    noise, depth, u_drop, u_det, i_noise, m_noise = rand
     o_range, o_valid, o_int, o_fine, o_obj = out
     recorded = noise.shape[0] > 0
     for i in range(rng_m.shape[0]):
@@ -481,7 +592,9 @@ def _finish(hits, limits, rand, drop, intensity, veg_class, out):
         x = refl[i] * math.exp(ia * math.log(c)) / (1.0 + math.exp(fp * math.log(r / fr)))
         v = gain * math.exp(gamma * math.log(max(x, 1e-12)))
         if recorded:
-            v *= 1.0 + i_noise[i]
+            # Material spread, mean-preserving (lognormal), then the sensor's own noise.
+            sd = spread[fine[i]]
+            v *= math.exp(sd * m_noise[i] - 0.5 * sd * sd) * (1.0 + i_noise[i])
         v = min(max(v, 0.0), 1.0)
         o_range[i], o_valid[i] = r, True
         o_int[i] = np.floor(v / step + 0.5) * step
@@ -502,10 +615,24 @@ def _rotate(dirs, R):
 def cast_scan(
     caster: SceneCaster, spec: LidarSpec, T_world_sensor: np.ndarray, directions: np.ndarray
 ) -> Hits:
-    """Cast a grid of sensor-frame rays from a sensor pose (flat Hits of H * N rays)."""
+    """Cast a grid of sensor-frame rays from a sensor pose (flat Hits of H * N rays).
+
+    Rays that meet the sensor's ego body first end there: no return (real sensors drop their
+    vehicle's returns below the minimum range; nuScenes labels the few beyond it ignore).
+    """
     flat = np.ascontiguousarray(directions.reshape(-1, 3), np.float32)
     R = np.ascontiguousarray(T_world_sensor[:3, :3], np.float32)
-    return caster.cast(T_world_sensor[:3, 3], _rotate(flat, R), spec.sensor.max_range_m)
+    hits = caster.cast(T_world_sensor[:3, 3], _rotate(flat, R), spec.sensor.max_range_m)
+    if spec.ego_body is not None:
+        # In the sensor frame: the mounting tilt (a degree or two) moves the box by centimetres.
+        t = spec.ego_body.entry_distance(flat, spec.sensor.mounting_height_m)
+        body = t < hits.range_m
+        hits.range_m[body] = np.inf
+        hits.fine[body] = FINE["none"]
+        hits.reflectivity[body] = 0.1
+        hits.obj[body] = -1
+        hits.cos_incidence[body] = 1.0
+    return hits
 
 
 def finish_scan(
@@ -526,9 +653,10 @@ def finish_scan(
             rng.random(n, np.float32),
             rng.random(n, np.float32),
             rng.standard_normal(n, np.float32) * np.float32(spec.intensity.noise),
+            rng.standard_normal(n, np.float32),
         )
     else:
-        rand = tuple(np.zeros(0, np.float32) for _ in range(5))
+        rand = tuple(np.zeros(0, np.float32) for _ in range(6))
     out = (
         np.empty(n, np.float32),
         np.empty(n, np.bool_),
@@ -551,6 +679,7 @@ def finish_scan(
             float(im.step),
         ),
         FINE["vegetation"],
+        material_spread_table(spec.material_spread),
         out,
     )
     rr, valid, inten, fine, obj = out

@@ -9,7 +9,9 @@
   0 = lowest beam) holding every (column, ring) slot of the sweep, no-returns as zeros, in the
   sensor frame x right, y forward, z up; ``lidarseg/<version>/<token>_lidarseg.bin`` (uint8
   general index), ``panoptic/<version>/<token>_panoptic.npz`` (key ``data``, uint16 general
-  index * 1000 + instance) and the json tables under ``<version>/``. Every sweep is a keyframe.
+  index * 1000 + instance, instances 1.. per scene) and the json tables under ``<version>/``,
+  every table the devkit loads (boxes with motion attributes, a map record and ``maps/*.png``;
+  label records share the lidar sample_data token). Every sweep is a keyframe.
 - PandaSet: ``<seq>/lidar/NN.pkl.gz`` (DataFrame x, y, z world frame, i 0-255, t, d = 0),
   ``poses.json``, ``timestamps.json``, ``annotations/semseg/NN.pkl.gz`` + ``classes.json``,
   ``annotations/cuboids/NN.pkl.gz`` and ``meta/``. Pickles hold only pandas and numpy objects
@@ -28,6 +30,7 @@ import json
 import pickle
 import uuid
 import zipfile
+import zlib
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,7 +50,7 @@ from adaptlps.preprocess.synth.classes import (
 )
 from adaptlps.preprocess.synth.lidar import LidarSpec, SimScan
 from adaptlps.shared.errors import ConfigError
-from adaptlps.shared.geometry import T_COMMON_RIGHTFWD, inverse, rot_to_quat
+from adaptlps.shared.geometry import T_COMMON_RIGHTFWD, inverse, rot_to_quat, rot_z
 from adaptlps.shared.labels import encode_kitti, encode_nuscenes, label_map
 
 
@@ -62,7 +65,8 @@ class FrameRecord:
         scan: the recorded sweep (sensor frame = common frame, x forward, y left).
         instance: (H, N) uint32 instance id of each slot's hit (0: none or stuff).
         moving: (H, N) bool moving flag of each slot's hit.
-        cuboids: list of dicts for the visible thing objects (PandaSet), see ``frame_cuboids``.
+        cuboids: list of dicts for the thing objects in range (PandaSet, nuScenes), see
+            ``frame_cuboids``.
     """
 
     index: int
@@ -261,8 +265,68 @@ _NUSC_VAL = (
 )  # fmt: skip
 
 
+# nuScenes attribute.json (v1.0): the motion / rider / posture attributes of the boxes.
+_NUSC_ATTRIBUTES = (
+    "vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider",
+    "cycle.without_rider", "pedestrian.sitting_lying_down", "pedestrian.standing",
+    "pedestrian.moving",
+)  # fmt: skip
+# visibility.json (v1.0): the fraction of the object visible in the cameras.
+_NUSC_VISIBILITY = (("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100"))
+_NUSC_VEHICLES = ("car", "truck", "bus", "trailer", "construction_vehicle")
+
+
+def _nusc_category_token(name: str) -> str:
+    return _det_token("category", name)
+
+
+def _nusc_attributes(fine_name: str, moving: bool, motion: str) -> list[str]:
+    """The attribute names of a box, from the world's own motion of its object."""
+    if fine_name in _NUSC_VEHICLES:
+        if moving:
+            return ["vehicle.moving"]
+        return ["vehicle.stopped" if motion == "Stopped" else "vehicle.parked"]
+    if fine_name in ("cyclist", "motorcyclist"):
+        return ["cycle.with_rider"]
+    if fine_name in ("bicycle", "motorcycle"):
+        return ["cycle.without_rider"]
+    if fine_name == "pedestrian":
+        return ["pedestrian.moving" if moving else "pedestrian.standing"]
+    return []  # barriers, cones: no attributes, as in nuScenes
+
+
+def _png_gray(pixels: np.ndarray) -> bytes:
+    """A deterministic 8-bit greyscale PNG (the devkit's map masks are PNG files)."""
+    h, w = pixels.shape
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        body = kind + data
+        return len(data).to_bytes(4, "big") + body + zlib.crc32(body).to_bytes(4, "big")
+
+    raw = b"".join(b"\x00" + row.tobytes() for row in np.asarray(pixels, np.uint8))
+    ihdr = w.to_bytes(4, "big") + h.to_bytes(4, "big") + bytes([8, 0, 0, 0, 0])
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(raw, 9))
+        + chunk(b"IEND", b"")
+    )
+
+
 class NuScenesWriter:
-    """Writes scenes in nuScenes' layout (keyframes only) under ``root``."""
+    """Writes scenes in nuScenes' layout (keyframes only) under ``root``.
+
+    The layout loads in the official devkit (``NuScenes(version, dataroot)``): every table it
+    reads is written (a map record with a small semantic-prior PNG under ``maps/``), and the
+    lidarseg and panoptic records carry the lidar sample_data token as their own token, as the
+    devkit's ``nusc.get('lidarseg', lidar_token)`` expects. Thing objects within range get a
+    sample_annotation per sample (global frame; size width, length, height; num_lidar_pts from
+    the sweep) with motion attributes from the world's own motion of the object (moving ->
+    vehicle.moving / pedestrian.moving, "Stopped" -> vehicle.stopped, else vehicle.parked /
+    pedestrian.standing; cycles with_rider / without_rider), linked prev/next per instance.
+    Panoptic instance ids are numbered 1.. per scene in order of first appearance, as the
+    devkit's ``generate_panoptic_labels`` numbers them.
+    """
 
     def __init__(self, root: Path, spec: LidarSpec, style: str, version: str = "v1.0-trainval"):
         self.root = Path(root)
@@ -280,6 +344,8 @@ class NuScenesWriter:
                 "ego_pose",
                 "lidarseg",
                 "panoptic",
+                "instance",
+                "sample_annotation",
             )
         }
         self.sensor_token = _det_token("sensor", "LIDAR_TOP")
@@ -308,6 +374,9 @@ class NuScenesWriter:
         self.t0_us = 1_533_201_470_000_000 + seq.index * 3_600_000_000
         self.samples: list[dict] = []
         self.sample_datas: list[dict] = []
+        self.panoptic_ids: dict[int, int] = {}  # world instance -> panoptic id in this scene
+        self.tracks: dict[int, list[dict]] = {}  # world instance -> its annotations, in time
+        self.track_fine: dict[int, int] = {}
         sensor = self.spec.sensor
         # calibrated_sensor: the LIDAR_TOP frame (x right, y forward) in the ego frame.
         T_ego_nus = sensor.T_level_sensor() @ T_COMMON_RIGHTFWD
@@ -330,8 +399,11 @@ class NuScenesWriter:
             }
         )
 
+    def _panoptic_id(self, instance: int) -> int:
+        return self.panoptic_ids.setdefault(int(instance), len(self.panoptic_ids) + 1)
+
     def write_frame(self, rec: FrameRecord) -> None:
-        """Write one keyframe: pcd.bin, lidarseg, panoptic and its table rows."""
+        """Write one keyframe: pcd.bin, lidarseg, panoptic, its boxes and its table rows."""
         scan = rec.scan
         H, N = scan.valid.shape
         # Column-major slots: columns clockwise (azimuth decreasing) from the left-rear, as the
@@ -348,7 +420,19 @@ class NuScenesWriter:
         data = np.column_stack([pts_nus, inten, ring]).astype(np.float32)
         fine = scan.fine.ravel()[idx]
         general = NUSCENES_GENERAL[fine]
-        inst = np.where(THING[fine], rec.instance.ravel()[idx], 0)
+        world_inst = np.where(THING[fine], rec.instance.ravel()[idx], 0)
+        # Panoptic ids 1.. per scene by first appearance: the boxes (in table order) first,
+        # then any hit object without a box (none when the boxes cover the sensor's range).
+        for c in rec.cuboids:
+            self._panoptic_id(c["instance"])
+        hit_ids, hit_counts = np.unique(world_inst[world_inst > 0], return_counts=True)
+        for k in hit_ids:
+            self._panoptic_id(k)
+        lut_keys = np.array(sorted(self.panoptic_ids), np.int64)
+        lut_vals = np.array([self.panoptic_ids[k] for k in lut_keys], np.int64)
+        inst = np.zeros(len(world_inst), np.int64)
+        has = world_inst > 0
+        inst[has] = lut_vals[np.searchsorted(lut_keys, world_inst[has])]
         panoptic = encode_nuscenes(general, inst)
 
         ts = self.t0_us + int(round(rec.time_s * 1e6))
@@ -363,14 +447,51 @@ class NuScenesWriter:
         _write_bytes(self.root / pan_name, _npz_bytes(data=panoptic.astype(np.uint16)))
 
         T = rec.T_world_ego
+        # ego_pose is 2-D, as nuScenes' localisation: z = 0 (the world's road plane).
+        T_global_ego = T.copy()
+        T_global_ego[2, 3] = 0.0
         self.tables["ego_pose"].append(
             {
                 "token": ego_token,
                 "timestamp": ts,
-                "rotation": [float(v) for v in rot_to_quat(T[:3, :3])],
-                "translation": [float(T[0, 3]), float(T[1, 3]), 0.0],
+                "rotation": [float(v) for v in rot_to_quat(T_global_ego[:3, :3])],
+                "translation": [float(v) for v in T_global_ego[:3, 3]],
             }
         )
+        # Boxes through the written ego pose, so that they sit on the points the devkit
+        # places with ego_pose @ calibrated_sensor.
+        T_global_world = T_global_ego @ inverse(T)
+        points_of = dict(zip(hit_ids.tolist(), hit_counts.tolist(), strict=True))
+        for c in rec.cuboids:
+            k = int(c["instance"])
+            fc = FINE_CLASSES[c["fine"]]
+            centre = T_global_world[:3, :3] @ np.asarray(c["centre"], float) + T_global_world[:3, 3]
+            R = T_global_world[:3, :3] @ rot_z(c["heading"])
+            length, width, height = c["size"]
+            n_pts = int(points_of.get(k, 0))
+            self.tracks.setdefault(k, []).append(
+                {
+                    "token": _det_token(
+                        "sample_annotation", self.seq.seed, self.seq.index, rec.index, k
+                    ),
+                    "sample_token": sample_token,
+                    "instance_token": _det_token("instance", self.seq.seed, self.seq.index, k),
+                    "visibility_token": "4" if n_pts > 0 else "1",
+                    "attribute_tokens": [
+                        _det_token("attribute", a)
+                        for a in _nusc_attributes(fc.name, bool(c["moving"]), c["motion"])
+                    ],
+                    "translation": [float(v) for v in centre],
+                    "size": [float(width), float(length), float(height)],
+                    "rotation": [float(v) for v in rot_to_quat(R)],
+                    "prev": "",
+                    "next": "",
+                    "num_lidar_pts": n_pts,
+                    "num_radar_pts": 0,
+                }
+            )
+            self.track_fine[k] = int(c["fine"])
+            self.tables["sample_annotation"].append(self.tracks[k][-1])
         self.samples.append(
             {
                 "token": sample_token,
@@ -397,29 +518,34 @@ class NuScenesWriter:
                 "next": "",
             }
         )
+        # The devkit reads labels as nusc.get('lidarseg', lidar_sample_data_token): the
+        # records' own tokens are the sample_data tokens (as in the released tables).
         self.tables["lidarseg"].append(
-            {
-                "token": _det_token("lidarseg", sd_token),
-                "sample_data_token": sd_token,
-                "filename": seg_name,
-            }
+            {"token": sd_token, "sample_data_token": sd_token, "filename": seg_name}
         )
         self.tables["panoptic"].append(
-            {
-                "token": _det_token("panoptic", sd_token),
-                "sample_data_token": sd_token,
-                "filename": pan_name,
-            }
+            {"token": sd_token, "sample_data_token": sd_token, "filename": pan_name}
         )
 
     def end_sequence(self) -> None:
-        """Link the scene's samples (prev/next) and add its scene row."""
-        for rows in (self.samples, self.sample_datas):
+        """Link the scene's samples and annotations (prev/next); add its scene and instances."""
+        for rows in (self.samples, self.sample_datas, *self.tracks.values()):
             for a, b in zip(rows, rows[1:], strict=False):
                 a["next"], b["prev"] = b["token"], a["token"]
         # `data` is the devkit's in-memory index, not part of sample.json.
         self.tables["sample"] += [{k: v for k, v in s.items() if k != "data"} for s in self.samples]
         self.tables["sample_data"] += self.sample_datas
+        for k, track in self.tracks.items():
+            name = NUSCENES_CATEGORIES[NUSCENES_GENERAL[self.track_fine[k]]]
+            self.tables["instance"].append(
+                {
+                    "token": track[0]["instance_token"],
+                    "category_token": _nusc_category_token(name),
+                    "nbr_annotations": len(track),
+                    "first_annotation_token": track[0]["token"],
+                    "last_annotation_token": track[-1]["token"],
+                }
+            )
         self.tables["scene"].append(
             {
                 "token": self.scene_token,
@@ -437,16 +563,40 @@ class NuScenesWriter:
         return np.eye(4)
 
     def close(self) -> None:
-        """Write the json tables (and empty tables the devkit expects)."""
+        """Write the json tables, the fixed ones (category, attribute, visibility) and the map."""
         out = self.root / self.version
         out.mkdir(parents=True, exist_ok=True)
         categories = [
-            {"token": _det_token("category", name), "name": name, "description": name, "index": i}
+            {"token": _nusc_category_token(name), "name": name, "description": name, "index": i}
             for i, name in enumerate(NUSCENES_CATEGORIES)
         ]
-        tables = {**self.tables, "category": categories}
-        for name in ("attribute", "visibility", "instance", "sample_annotation", "map"):
-            tables[name] = []
+        attributes = [
+            {"token": _det_token("attribute", name), "name": name, "description": name}
+            for name in _NUSC_ATTRIBUTES
+        ]
+        visibility = [
+            {"token": token, "level": level, "description": f"visibility of whole object {level}"}
+            for token, level in _NUSC_VISIBILITY
+        ]
+        # One semantic-prior map for every log (the devkit indexes log -> map on load).
+        map_token = _det_token("map", self.version)
+        map_name = f"maps/{map_token}.png"
+        _write_bytes(self.root / map_name, _png_gray(np.zeros((8, 8), np.uint8)))
+        maps = [
+            {
+                "token": map_token,
+                "log_tokens": [r["token"] for r in self.tables["log"]],
+                "category": "semantic_prior",
+                "filename": map_name,
+            }
+        ]
+        tables = {
+            **self.tables,
+            "category": categories,
+            "attribute": attributes,
+            "visibility": visibility,
+            "map": maps,
+        }
         for name, rows in sorted(tables.items()):
             (out / f"{name}.json").write_text(json.dumps(rows, indent=0) + "\n")
 
@@ -503,8 +653,19 @@ def _quat_dict(R: np.ndarray) -> dict:
     return {"w": w, "x": x, "y": y, "z": z}
 
 
+POSE_BELOW_OPTICAL_CENTRE_M = 1.55
+"""How far below the lidar's optical centre PandaSet's lidar pose origin lies (along the lidar's
+z axis): fitted to the beam table on the real sequence 002 (``fit_optical_centre``, 1.545-1.55 m
+on both frames). The writer puts its poses there, as the real data does, so the reader has to
+find the centre as it does on real data."""
+
+
 class PandaSetWriter:
-    """Writes sequences in PandaSet's layout under ``root/<seq>``."""
+    """Writes sequences in PandaSet's layout under ``root/<seq>``.
+
+    The poses follow the real data's convention: their origin is POSE_BELOW_OPTICAL_CENTRE_M
+    below the optical centre (the points, in the world frame, are where they are).
+    """
 
     def __init__(self, root: Path, spec: LidarSpec, style: str):
         self.root = Path(root)
@@ -565,11 +726,13 @@ class PandaSetWriter:
         )
         for path, raw in files:
             self.files.submit(path, lambda raw=raw: gzip.compress(raw, compresslevel=1, mtime=0))
-        # The pose of the lidar (x right, y forward) in the world.
+        # The pose of the lidar (x right, y forward) in the world, its origin below the
+        # optical centre along the lidar's z axis (the real convention, SPEC-datasets.md 1.2).
         T_nus = T @ T_COMMON_RIGHTFWD
+        origin = T[:3, 3] - POSE_BELOW_OPTICAL_CENTRE_M * T[:3, 2]
         self.poses.append(
             {
-                "position": {"x": float(T[0, 3]), "y": float(T[1, 3]), "z": float(T[2, 3])},
+                "position": {"x": float(origin[0]), "y": float(origin[1]), "z": float(origin[2])},
                 "heading": _quat_dict(T_nus[:3, :3]),
             }
         )

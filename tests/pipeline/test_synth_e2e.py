@@ -86,6 +86,10 @@ def test_cli_virtual_scans_fidelity_preview(synth_config, tmp_path):
     v, n = m["virtual"], m["naive"]
     assert v["hit_iou"] > n["hit_iou"] and v["range_error_median_m"] < n["range_error_median_m"]
     assert v["semantic_agreement"] > 0.9 and v["range_error_median_m"] < 0.05
+    # Against the recorded scans too, with the target's return model applied.
+    assert set(m["against"]) == {"ideal", "recorded"} and m["return_model"]
+    rec = m["against"]["recorded"]
+    assert rec["virtual"]["hit_iou"] > rec["naive"]["hit_iou"]
     res = runner.invoke(
         main,
         [

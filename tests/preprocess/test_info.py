@@ -52,8 +52,9 @@ def test_info_pandaset_real(real_data):
     assert s["scans"] == 2 and s["points_per_scan"] == [106_169, 106_183]
     assert s["beams"] is None and 0 < s["occupied_rows"] <= 64
     assert s["instances"] > 50 and s["has_poses"]
-    # relative to the pose origin, which is not the optical centre: about 0.2-0.3 m
-    assert 0.0 < s["height_m"] < 1.0
+    # from the optical centre the reader fits (about 1.55 m above the pose origin, from which
+    # the road would be only 0.2-0.3 m down): a roof-mounted sensor's height
+    assert 1.4 < s["height_m"] < 2.2
     assert "optical centre" in doc["note"]
 
 

@@ -1,4 +1,5 @@
 import importlib.util
+import os
 import warnings
 
 import numpy as np
@@ -179,3 +180,202 @@ def test_unknown_scene(tiny_nuscenes):
         open_reader("nuscenes", tiny_nuscenes.root, "scene-9999")
     with pytest.raises(DataError, match="no scene"):
         list_sequences("nuscenes", tiny_nuscenes.root, ["scene-9999"])
+
+
+# --- fingerprints: exactly the scene's files -------------------------------------------------
+
+
+def _key(root, scene):
+    from adaptlps.preprocess.stages.common import fingerprint_files
+
+    reader = open_reader("nuscenes", root, scene, labels=False)
+    return fingerprint_files(str(root), scene, reader.input_files())
+
+
+def test_input_files_are_the_scenes_own(tiny_nuscenes):
+    root = tiny_nuscenes.root
+    files = set(open_reader("nuscenes", root, "scene-0002", labels=False).input_files())
+    own = {f["path"] for f in tiny_nuscenes.scenes["scene-0002"] if f["key"]}
+    assert own <= files  # keyframes only: the sweep is not read
+    assert not {f["path"] for f in tiny_nuscenes.scenes["scene-0001"]} & files
+    assert tiny_nuscenes.tables / "sample_data.json" in files
+    labels = {p for p in files if "lidarseg" in p.parts or "panoptic" in p.parts}
+    assert len(labels) == 3  # two lidarseg files and one panoptic file, even with labels=False
+    with_sweeps = open_reader("nuscenes", root, "scene-0002", sweeps=True).input_files()
+    assert len(with_sweeps) == len(files) + 1
+
+
+def test_fingerprint_ignores_other_files_and_sees_the_scenes(tiny_nuscenes):
+    root = tiny_nuscenes.root
+    key = _key(root, "scene-0002")
+    # files elsewhere under the root: a camera image, a map, another scene's scan
+    (root / "samples" / "CAM_FRONT" / "x.jpg").write_bytes(b"\xff\xd8")
+    (root / "maps").mkdir()
+    (root / "maps" / "expansion.png").write_bytes(b"png")
+    other = tiny_nuscenes.scenes["scene-0001"][0]["path"]
+    st = other.stat()
+    os.utime(other, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert _key(root, "scene-0002") == key
+    # touching one of the scene's own lidar files changes it
+    own = tiny_nuscenes.scenes["scene-0002"][0]["path"]
+    st = own.stat()
+    os.utime(own, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    changed = _key(root, "scene-0002")
+    assert changed != key
+    # and so does a label file of the scene
+    seg = (
+        tiny_nuscenes.root / f"lidarseg/v1.0-mini/{tiny_nuscenes.scenes['scene-0002'][0]['token']}"
+    )
+    seg = seg.with_name(seg.name + "_lidarseg.bin")
+    seg.write_bytes(seg.read_bytes())
+    os.utime(seg, ns=(st.st_atime_ns, st.st_mtime_ns + 3 * 10**9))
+    assert _key(root, "scene-0002") != changed
+
+
+def test_fingerprint_of_a_missing_listed_file_is_defined(tmp_path):
+    from adaptlps.preprocess.stages.common import fingerprint_files
+
+    a = tmp_path / "a.bin"
+    a.write_bytes(b"1")
+    k1 = fingerprint_files(str(tmp_path), "s", [a, tmp_path / "gone.bin"])
+    assert k1 == fingerprint_files(str(tmp_path), "s", [tmp_path / "gone.bin", a])
+    (tmp_path / "gone.bin").write_bytes(b"")
+    assert fingerprint_files(str(tmp_path), "s", [a, tmp_path / "gone.bin"]) != k1
+
+
+def test_pseudo_sequence_inputs(real_data):
+    root = real_data / "nuscenes"
+    with pytest.warns(UserWarning):
+        files = open_reader("nuscenes", root, "samples", labels=False).input_files()
+    assert {p.name for p in files} == {
+        FULL.split("/")[-1],
+        SMALL.split("/")[-1],
+        SEG.split("/")[-1],
+    }
+
+
+# --- lidarseg without panoptic: blocker 3 ------------------------------------------------------
+
+
+def test_lidarseg_without_instances_is_a_clear_error_in_the_map_stages(tiny_nuscenes):
+    from adaptlps.preprocess.stages.common import dynamic_mask
+
+    scan = open_reader("nuscenes", tiny_nuscenes.root, "scene-0002")[1]  # lidarseg only, no boxes
+    assert scan.semantic is not None and scan.instance is None and scan.moving is None
+    with pytest.raises(DataError, match="panoptic expansion") as e:
+        dynamic_mask(scan, "moving", "challenge16")
+    assert scan.source in str(e.value)
+    with pytest.raises(DataError, match="instance ids"):
+        dynamic_mask(scan, "things", "challenge16")
+
+
+# --- boxes ---------------------------------------------------------------------------------
+
+
+def _boxes(rows):
+    from adaptlps.preprocess.datasets.nuscenes import BOX_DTYPE
+
+    out = np.zeros(len(rows), BOX_DTYPE)
+    for k, (centre, size, yaw, inst, general, moving) in enumerate(rows):
+        out[k]["centre"], out[k]["size"] = centre, size
+        out[k]["rotation"] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        out[k]["instance"], out[k]["general"], out[k]["moving"] = inst, general, moving
+    return out
+
+
+def test_points_in_boxes_rotated_known_answer():
+    from adaptlps.preprocess.datasets.nuscenes import points_in_boxes
+
+    # a 4 m long (x), 2 m wide box yawed by 90 deg: it spans 2 m in x and 4 m in y
+    boxes = _boxes([((10.0, 0.0, 1.0), (2.0, 4.0, 2.0), np.pi / 2, 1, 17, False)])
+    pts = np.array([[10.0, 1.9, 1.0], [10.9, 0.0, 1.0], [11.5, 0.0, 1.0], [10.0, 0.0, 2.5]])
+    np.testing.assert_array_equal(points_in_boxes(pts, boxes)[:, 0], [True, True, False, False])
+    assert points_in_boxes(pts, boxes[:0]).shape == (4, 0)
+
+
+def test_panoptic_from_boxes_follows_the_devkit_rule():
+    from adaptlps.preprocess.datasets.nuscenes import panoptic_from_boxes
+
+    car = ((0, 0, 0), (1, 1, 1), 0.0, 3, 17, False)
+    boxes = _boxes([car, ((5, 0, 0), (1, 1, 1), 0.0, 4, 2, True)])
+    general = np.array([17, 24, 17, 17, 2, 17])
+    inside = np.array([[1, 0], [1, 0], [1, 1], [0, 0], [0, 1], [0, 1]], bool)
+    # car in its box; road in a box (stuff, kept); car in two boxes but matching one; car in no
+    # box (-> 0); pedestrian in its box; car in the pedestrian's box (no match -> 0)
+    np.testing.assert_array_equal(
+        panoptic_from_boxes(general, inside, boxes), [17003, 24000, 17003, 0, 2004, 0]
+    )
+    two_cars = _boxes([car, car])
+    assert panoptic_from_boxes(np.array([17]), np.ones((1, 2), bool), two_cars)[0] == 0
+
+
+def test_moving_points_uniform_per_instance():
+    from adaptlps.preprocess.datasets.nuscenes import moving_points
+
+    boxes = _boxes(
+        [((0, 0, 0), (1, 1, 1), 0.0, 1, 17, True), ((5, 0, 0), (1, 1, 1), 0.0, 2, 17, False)]
+    )
+    inside = np.array([[1, 0], [1, 0], [0, 0], [0, 1], [1, 0]], bool)
+    things = np.array([True, True, True, True, False])
+    np.testing.assert_array_equal(
+        moving_points(inside, boxes, things, None), [True, True, False, False, False]
+    )
+    instance = np.array([7, 7, 7, 8, 0], np.uint32)  # instance 7: 2 of 3 points in a moving box
+    np.testing.assert_array_equal(
+        moving_points(inside, boxes, things, instance), [True, True, True, False, False]
+    )
+
+
+# --- the parsed index on disk ---------------------------------------------------------------
+
+
+def test_index_is_stored_once_and_reused(tiny_nuscenes, tmp_path, monkeypatch):
+    from adaptlps.preprocess.datasets import nuscenes as nus
+
+    cache = tmp_path / "index-cache"
+    monkeypatch.setenv("ADAPTLPS_INDEX_CACHE", str(cache))
+    monkeypatch.setattr(nus, "DISK_INDEX_MIN_BYTES", 0)
+    nus._load_index.cache_clear()
+    first = open_reader("nuscenes", tiny_nuscenes.root, "scene-0002")
+    stored = list(cache.glob("*.npz"))
+    assert len(stored) == 1 and not list(cache.glob("*tmp*"))
+
+    # a new process (no lru entry) loads the stored index and never parses the tables
+    def no_parse(*args):
+        raise AssertionError("parsed the tables again")
+
+    nus._load_index.cache_clear()
+    monkeypatch.setattr(nus, "_parse_index", no_parse)
+    again = open_reader("nuscenes", tiny_nuscenes.root, "scene-0002")
+    assert [f.pcd for f in again.frames] == [f.pcd for f in first.frames]
+    for a, b in zip(again.frames, first.frames, strict=True):
+        np.testing.assert_array_equal(a.pose, b.pose)
+        assert (a.lidarseg, a.panoptic) == (b.lidarseg, b.panoptic)
+    np.testing.assert_array_equal(again[0].instance, first[0].instance)
+    # a changed table is a new key: parsed again
+    nus._load_index.cache_clear()
+    (tiny_nuscenes.tables / "scene.json").write_text(
+        (tiny_nuscenes.tables / "scene.json").read_text() + " "
+    )
+    with pytest.raises(AssertionError, match="parsed the tables again"):
+        open_reader("nuscenes", tiny_nuscenes.root, "scene-0002")
+    # a damaged stored index is parsed again instead of failing
+    monkeypatch.undo()
+    monkeypatch.setenv("ADAPTLPS_INDEX_CACHE", str(cache))
+    monkeypatch.setattr(nus, "DISK_INDEX_MIN_BYTES", 0)
+    nus._load_index.cache_clear()
+    for p in cache.glob("*.npz"):
+        p.write_bytes(b"garbage")
+    assert len(open_reader("nuscenes", tiny_nuscenes.root, "scene-0002")) == 2
+    nus._load_index.cache_clear()
+
+
+def test_small_tables_are_not_stored(tiny_nuscenes, tmp_path, monkeypatch):
+    from adaptlps.preprocess.datasets import nuscenes as nus
+
+    monkeypatch.setenv("ADAPTLPS_INDEX_CACHE", str(tmp_path / "c"))
+    nus._load_index.cache_clear()
+    open_reader("nuscenes", tiny_nuscenes.root, "scene-0002")
+    assert not (tmp_path / "c").exists()
+    monkeypatch.setenv("ADAPTLPS_INDEX_CACHE", "off")
+    assert nus.index_cache_dir() is None

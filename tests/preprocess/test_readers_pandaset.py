@@ -2,10 +2,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from adaptlps.preprocess.config import PoseConfig
 from adaptlps.preprocess.datasets import PandaSetReader, list_sequences, open_reader
+from adaptlps.preprocess.stages.poses import estimate_road_plane
+from adaptlps.preprocess.synth.writers import POSE_BELOW_OPTICAL_CENTRE_M
 from adaptlps.shared.errors import ConfigError
+from adaptlps.shared.estimation import fit_optical_centre
 from adaptlps.shared.geometry import transform
 from adaptlps.shared.labels import CHALLENGE16, label_map
+from adaptlps.shared.sensors import preset
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +73,8 @@ def test_real_semseg_and_cuboid_instances(real_data, real_scans):
 
 
 def test_tiny_sequence_frames_and_poses(tiny_pandaset):
-    reader = open_reader("pandaset", tiny_pandaset.root, "001")
+    # optical_centre_m=0: the sensor frame is the pose frame (the tiny scene has no beams to fit)
+    reader = open_reader("pandaset", tiny_pandaset.root, "001", optical_centre_m=0.0)
     assert len(reader) == 2
     for f, scan in enumerate(reader):
         keep = tiny_pandaset.d[f] == 0
@@ -107,13 +113,18 @@ def test_tiny_pandarGT_keeps_its_own_boxes(tiny_pandaset):
 def test_list_sequences_split(tmp_path, tiny_pandaset):
     root = tiny_pandaset.root
     assert list_sequences("pandaset", root) == ["001"]
-    for name in ("003", "010", "002", "004"):
+    for name in ("003", "010", "002", "004", "005"):
         (root / name / "lidar").mkdir(parents=True)
-    assert list_sequences("pandaset", root) == ["001", "002", "003", "004", "010"]
+        (root / name / "lidar" / "00.pkl.gz").touch()
+        if name != "005":  # 005: cuboids only, no semseg (like a quarter of PandaSet)
+            (root / name / "annotations" / "semseg").mkdir(parents=True)
+            (root / name / "annotations" / "semseg" / "00.pkl.gz").touch()
+    assert list_sequences("pandaset", root) == ["001", "002", "003", "004", "005", "010"]
     assert list_sequences("pandaset", root, "train") == ["001", "002", "003", "004"]
     assert list_sequences("pandaset", root, "val") == ["010"]
+    assert list_sequences("pandaset", root, "test") == ["005"]
     with pytest.raises(ConfigError):
-        list_sequences("pandaset", root, "test")
+        list_sequences("pandaset", root, "nope")
     with pytest.raises(ConfigError):
         PandaSetReader(root, "001", lidar=2)
 
@@ -121,3 +132,55 @@ def test_list_sequences_split(tmp_path, tiny_pandaset):
 def test_without_labels(tiny_pandaset):
     scan = PandaSetReader(tiny_pandaset.root, "001", labels=False)[0]
     assert scan.semantic is None and scan.instance is None and scan.moving is None
+
+
+def _cones(centre_m: float, seed: int = 0) -> np.ndarray:
+    """Returns of the Pandar64 table from an optical centre ``centre_m`` above the origin.
+
+    The rays hit a road 1.8 m below the centre and walls 6-30 m away, with 2 cm range noise.
+    """
+    rng = np.random.default_rng(seed)
+    el = np.radians(rng.choice(preset("pandar64").elevations_deg, 40000))
+    az = rng.uniform(-np.pi, np.pi, len(el))
+    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+    wall = rng.uniform(6, 30, len(el)) / np.cos(el)
+    road = np.where(el < 0, 1.8 / np.maximum(-np.sin(el), 1e-9), np.inf)
+    t = np.minimum(wall, road) + rng.normal(0, 0.02, len(el))
+    return (d * t[:, None] + [0.0, 0.0, centre_m]).astype(np.float32)
+
+
+@pytest.mark.parametrize("centre_m", [0.0, 1.55, -0.4, 2.2])
+def test_fit_optical_centre_known_answer(centre_m):
+    fit = fit_optical_centre(_cones(centre_m), preset("pandar64").elevations_deg)
+    assert fit.offset_m == pytest.approx(centre_m, abs=0.01)
+    assert fit.residual < 0.1 and (centre_m == 0.0 or fit.residual_at_origin > 3 * fit.residual)
+
+
+def test_real_optical_centre_puts_rows_and_road_right(real_data, real_scans):
+    # Fitted to the beam table on frame 0 (1.545-1.55 m on either frame, any subsample).
+    reader = open_reader("pandaset", real_data / "pandaset", "002")
+    assert reader.optical_centre_m == pytest.approx(1.55, abs=0.01)
+    raw = open_reader("pandaset", real_data / "pandaset", "002", optical_centre_m=0.0)
+    sensor = preset("pandar64")
+    for scan, plain in zip(real_scans, raw, strict=True):
+        # The same world points, seen from 1.55 m higher up the lidar's z axis.
+        np.testing.assert_allclose(
+            plain.points - scan.points, [[0, 0, 1.55]] * len(scan), atol=2e-3
+        )
+        top6 = lambda s: (sensor.project(s.points)[0] < 6).mean()  # noqa: E731
+        assert top6(plain) > 0.55 and top6(scan) < 0.15  # from the pose origin: 60 % on top
+        el = np.degrees(np.arcsin(scan.points[:, 2] / np.linalg.norm(scan.points, axis=1)))
+        lo, hi = np.percentile(el, [0.5, 99.9])
+        assert -26 < lo < -20 and 14 < hi < 17  # the Pandar64's field of view, -24.9 to +14.9
+        # The road plane is now 1.8 m below (0.22 m below the pose origin: implausible).
+        plane = estimate_road_plane(scan.points, PoseConfig(below_m=1.0), scan.frame)
+        assert plane.ok and plane.height_m == pytest.approx(1.84, abs=0.05)
+        assert plane.inlier_ratio >= PoseConfig().min_inlier_ratio
+
+
+def test_optical_centre_option_must_be_a_number(tiny_pandaset):
+    # (The synthetic writer's poses sit POSE_BELOW_OPTICAL_CENTRE_M below the centre; that the
+    # reader finds it exactly is tests/synth/test_datasets.py's pose check.)
+    assert POSE_BELOW_OPTICAL_CENTRE_M == pytest.approx(1.55)
+    with pytest.raises(ConfigError, match="optical_centre_m"):
+        PandaSetReader(tiny_pandaset.root, "001", optical_centre_m="high")

@@ -4,9 +4,11 @@ import numpy as np
 import pytest
 
 from adaptlps.preprocess.datasets import SemanticKittiReader, list_sequences, open_reader
+from adaptlps.preprocess.datasets.semantickitti import unfolded_rings
 from adaptlps.shared.errors import ConfigError, DataError
-from adaptlps.shared.estimation import count_beams, fit_road_plane
+from adaptlps.shared.estimation import count_beams, fit_road_plane, unfold_scan_rows
 from adaptlps.shared.labels import CHALLENGE16, SEM13, decode_kitti
+from adaptlps.shared.sensors import preset
 
 
 def _read_real(real_data, seq, **options):
@@ -27,7 +29,8 @@ def test_real_scan(real_data, seq, n_points, height, objects, raw_ids, inst_poin
     assert scan.intensity.dtype == np.float32
     assert 0.0 <= scan.intensity.min() and scan.intensity.max() <= 1.0
     np.testing.assert_array_equal(scan.T_world_sensor, np.eye(4))
-    assert scan.ring is None
+    # rings from scan unfolding: 64 of them, 0 = the lowest beam
+    assert scan.ring.dtype == np.int16 and set(np.unique(scan.ring)) == set(range(64))
     raw = np.fromfile(real_data / f"semantickitti/sequences/{seq}/labels/000000.label", np.uint32)
     sem_raw, inst_raw = decode_kitti(raw)
     # instances: 14 objects in both scans; in "08" the raw instance numbers 1-3 are used by a
@@ -128,3 +131,41 @@ def test_list_sequences(real_data, tiny_kitti):
         open_reader("semantickitti", tiny_kitti.root, "00", label_space="sem19")
     with pytest.raises(ConfigError, match="unexpected keyword"):
         open_reader("semantickitti", tiny_kitti.root, "00", sweeps=True)
+
+
+@pytest.mark.parametrize(
+    ("seq", "fill_unfold", "fill_nearest"), [("00", 0.91, 0.854), ("08", 0.893, 0.839)]
+)
+def test_real_rings_fill_more_than_nearest_beam(real_data, seq, fill_unfold, fill_nearest):
+    sensor = preset("hdl64")
+    _, scan = _read_real(real_data, seq)
+    _, plain = _read_real(real_data, seq, unfold_rings=False)
+    assert plain.ring is None
+    np.testing.assert_array_equal(scan.ring, 63 - unfold_scan_rows(scan.points))
+
+    def fill(ring):
+        row, col, rng = sensor.project(scan.points, ring)
+        ok = (row >= 0) & (rng >= sensor.min_range_m) & (rng <= sensor.max_range_m)
+        return len(np.unique(row[ok].astype(np.int64) * sensor.width + col[ok])) / (64 * 1024)
+
+    # Unfolded rows leave ~6 % fewer holes (one point per ring and column, as the laser fired).
+    assert fill(scan.ring) == pytest.approx(fill_unfold, abs=0.003)
+    assert fill(None) == pytest.approx(fill_nearest, abs=0.003)
+    # The top ring's mean elevation is the table's top beam (+2.5 deg), the bottom ring's -23.7.
+    el = np.degrees(np.arcsin(scan.points[:, 2] / np.linalg.norm(scan.points, axis=1)))
+    assert np.median(el[scan.ring == 63]) == pytest.approx(2.5, abs=0.15)
+    assert np.median(el[scan.ring == 0]) == pytest.approx(-23.75, abs=0.15)
+
+
+def test_rings_fall_back_to_none_when_the_order_is_lost(real_data):
+    _, scan = _read_real(real_data, "00")
+    assert unfolded_rings(scan.points).max() == 63
+    shuffled = scan.points[np.random.default_rng(0).permutation(len(scan))]
+    assert unfolded_rings(shuffled) is None  # hundreds of wraps
+    assert unfolded_rings(scan.points[scan.ring >= 2]) is None  # 62 rings: cropped
+    assert unfolded_rings(scan.points[:10]) is None
+    # two rings swapped: the right count, but elevations no longer fall ring by ring
+    a, b = scan.ring == 40, scan.ring == 41
+    swapped = np.concatenate([scan.points[scan.ring > 41], scan.points[a], scan.points[b],
+                              scan.points[scan.ring < 40]])  # fmt: skip
+    assert unfolded_rings(swapped) is None

@@ -75,7 +75,9 @@ def test_tilt_and_height_move_the_rays():
 
 
 def test_recorded_noise_and_drop():
-    spec = lidar_spec(_sensor(noise=0.05), azimuth_steps=720, random_drop=0.1)
+    # No material spread: on this saturating target it would clip (its own test is in
+    # test_realism.py).
+    spec = lidar_spec(_sensor(noise=0.05), azimuth_steps=720, random_drop=0.1, material_spread=0.0)
     caster = SceneCaster(PlaneWorld(reflectivity=5.0))  # bright: weak-return drop negligible
     caster.set_time(0.0)
     ideal, rec = simulate_pair(
