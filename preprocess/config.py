@@ -57,6 +57,9 @@ class PoseConfig:
         below_m: only points at least this far below the sensor are candidates.
         max_radius_m: only points within this horizontal radius are candidates.
         min_inliers: fewer inliers: no plausible plane.
+        below_weight: a RANSAC hypothesis scores its inliers less this many times the points
+            below it (the road is the lowest extensive surface; see
+            ``adaptlps.shared.estimation.fit_road_plane``); 0: inliers only.
         min_inlier_ratio: a plane holding a smaller share of the candidate points is
             implausible (a horizontal slice through walls, not a road).
         min_height_m, max_height_m: a plane outside this height below the sensor is implausible.
@@ -69,11 +72,12 @@ class PoseConfig:
     max_normal_angle_deg: float = 10.0
     distance_threshold_m: float = 0.1
     refine_threshold_m: float = 0.04
-    iterations: int = 60
+    iterations: int = 200
     max_points: int = 3000
     below_m: float = 0.3
     max_radius_m: float = 40.0
     min_inliers: int = 50
+    below_weight: float = 1.0
     min_inlier_ratio: float = 0.15
     min_height_m: float = 0.3
     max_height_m: float = 5.0
@@ -96,6 +100,8 @@ class PoseConfig:
         )
         if not 0 <= self.min_inlier_ratio < 1:
             raise ConfigError("[pose] min_inlier_ratio must lie in [0, 1)")
+        if self.below_weight < 0:
+            raise ConfigError("[pose] below_weight must be >= 0")
         if self.max_normal_angle_deg >= 90:
             raise ConfigError("[pose] max_normal_angle_deg must be below 90")
         if not 0 <= self.min_height_m < self.max_height_m:

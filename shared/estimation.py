@@ -79,6 +79,7 @@ def fit_road_plane(
     max_radius_m: float = 40.0,
     min_inliers: int = 50,
     seed: int = 0,
+    below_weight: float = 1.0,
 ) -> RoadPlane:
     """RANSAC road plane.
 
@@ -86,6 +87,14 @@ def fit_road_plane(
     hypothesis is a plane through three of them whose normal lies within
     ``max_normal_angle_deg`` of +Z. All hypotheses are scored at once (vectorised), the best is
     refined by least squares (SVD) on its inliers.
+
+    A hypothesis scores its inliers less ``below_weight`` times the candidates lying more than
+    ``distance_threshold_m`` below it. The road is the lowest extensive surface: next to nothing
+    lies below it, while a level slice through car roofs, bonnets, walls and hedges, or a
+    sidewalk, has the road beneath it. Counting inliers alone, that slice often wins: on the
+    real PandaSet fixture (seq 002) the parked cars' roofs 0.3-0.7 m below the lidar beat the
+    road in 20-25 % of the seeds, and on synthetic scans with an ego body (which hides the
+    near road behind the car) a sidewalk beat it in 3 of 6 scans of a sequence.
 
     Args:
         points: (N, 3) float32/64 sensor-frame points.
@@ -97,6 +106,8 @@ def fit_road_plane(
         max_radius_m: only points within this horizontal radius are candidates.
         min_inliers: fewer inliers means no plausible plane (``ok`` False).
         seed: RNG seed (the result is deterministic for a given seed).
+        below_weight: weight of the candidates below a hypothesis in its score (0: inliers
+            only).
 
     Returns:
         The RoadPlane; when no plausible plane exists, ``ok`` is False, the normal +Z and the
@@ -128,11 +139,11 @@ def fit_road_plane(
     offsets = -np.einsum("ij,ij->i", normals, tri[:, 0])
 
     # Score all hypotheses at once: (K, M) distances in float32 to halve the memory traffic.
-    dist = np.abs(
-        cand.astype(np.float32) @ normals.T.astype(np.float32) + offsets.astype(np.float32)
-    )
+    signed = cand.astype(np.float32) @ normals.T.astype(np.float32) + offsets.astype(np.float32)
+    dist = np.abs(signed)
     counts = (dist < distance_threshold_m).sum(axis=0)
-    best = int(np.argmax(counts))
+    under = (signed < -distance_threshold_m).sum(axis=0)
+    best = int(np.argmax(counts - below_weight * under))
     inliers = cand[dist[:, best] < distance_threshold_m]
 
     # Least-squares refinement: two rounds of SVD on the inliers of a tighter band, so that

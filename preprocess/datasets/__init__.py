@@ -21,7 +21,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import ClassVar, Protocol
 
-from adaptlps.preprocess.datasets import pandaset, semantickitti
+from adaptlps.preprocess.datasets import nuscenes, pandaset, semantickitti
 from adaptlps.preprocess.datasets.nuscenes import NuScenesReader
 from adaptlps.preprocess.datasets.pandaset import PandaSetReader
 from adaptlps.preprocess.datasets.semantickitti import SemanticKittiReader
@@ -84,10 +84,11 @@ DEFAULT_SPLITS: dict[str, dict[str, str]] = {
 
 LABEL_CHECKS: dict[str, Callable[[Path, str], bool]] = {
     "semantickitti": semantickitti.sequence_has_labels,
+    "nuscenes": nuscenes.sequence_has_labels,
     "pandaset": pandaset.sequence_has_labels,
 }
-"""``check(root, sequence)``: every scan of the sequence has labels. Formats without one
-(nuScenes: lidarseg is per sample, its reader reports what is missing) are not checked."""
+"""``check(root, sequence)``: every scan of the sequence has labels (nuScenes: every keyframe
+of the scene has its lidarseg file)."""
 
 UNLABELLED_SPLIT = "test"
 """The one split name that may hold sequences without labels."""
@@ -147,9 +148,10 @@ def resolve_splits(
     sorted order, when there are at least two), "rest" (every sequence no other split takes) or
     a split name of the reader ("train", "valid", ...); no splits at all means the reader's
     official ones (``DEFAULT_SPLITS``). Sequences without labels (``LABEL_CHECKS``: KITTI
-    11-21, PandaSet sequences without semseg) are never in a labelled split: "all", "last" and
-    "rest" pass them over, and a list or reader split that selects one is an error. Only a split
-    named "test" may hold them (and takes them all). Empty splits are left out.
+    11-21, PandaSet sequences without semseg, nuScenes scenes without lidarseg) are never in a
+    labelled split: "all", "last" and "rest" pass them over, and a list or reader split that
+    selects one is an error. Only a split named "test" may hold them (and takes them all). Empty
+    splits are left out.
 
     Args:
         format: a key of ``READERS``.

@@ -695,6 +695,18 @@ class NuScenesReader(SequenceReader):
         return [s for s in splits[split] if s in set(present)]
 
 
+def sequence_has_labels(root: Path | str, sequence: str) -> bool:
+    """True when every keyframe of a scene has its lidarseg file (listed and on disk).
+
+    Only keyframes are labelled (sweeps never are), so sweeps do not count. A copy without
+    nuScenes-lidarseg (v1.0-test, or the plain v1.0 download) has none.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the bare sample files' "no poses"
+        frames = NuScenesReader(root, sequence, labels=True).frames
+    return bool(frames) and all(f.lidarseg is not None and f.lidarseg.is_file() for f in frames)
+
+
 def _load_panoptic(path: Path) -> np.ndarray:
     try:
         with np.load(path) as npz:

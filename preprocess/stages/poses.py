@@ -32,7 +32,7 @@ from adaptlps.shared.estimation import RoadPlane, fit_road_plane
 from adaptlps.shared.store import write_array
 
 STAGE = "pose"
-VERSION = 2
+VERSION = 3
 REFINE_POINTS = 20000
 
 
@@ -54,6 +54,7 @@ def estimate_road_plane(points: np.ndarray, cfg: PoseConfig, frame: int = 0) -> 
         max_radius_m=cfg.max_radius_m,
         min_inliers=cfg.min_inliers,
         seed=cfg.seed + int(frame),
+        below_weight=cfg.below_weight,
     )
     if not plane.ok or cfg.refine_threshold_m >= cfg.distance_threshold_m:
         return plane
@@ -79,7 +80,17 @@ def estimate_road_plane(points: np.ndarray, cfg: PoseConfig, frame: int = 0) -> 
         if n[2] < cos_max:
             return plane
         normal, offset = n, -float(n @ centroid)
-    return RoadPlane(normal, float(offset), len(inl) / max(len(cand), 1), len(inl), ok=True)
+    # Support: the candidates in RANSAC's band less those in the equally thick band just above
+    # it. A road is a peak of the height profile, a level slice through walls is not (it holds
+    # as many points as the slab above it: 0.18 of a walls-only scan in the band, 0 in
+    # excess). The tight band's share, used before, told them apart too but holds only
+    # 0.12-0.15 of a real street's candidates (cambered, sloping: PandaSet 002 lies 2 deg off
+    # level over 40 m), under min_inlier_ratio.
+    d = cand @ normal + offset
+    t = cfg.distance_threshold_m
+    n_in = int((np.abs(d) < t).sum())
+    n_above = int(((d >= t) & (d < 3 * t)).sum())
+    return RoadPlane(normal, float(offset), max(n_in - n_above, 0) / max(len(cand), 1), n_in)
 
 
 @dataclass

@@ -103,3 +103,51 @@ def test_deterministic_per_frame():
     a = estimate_road_plane(pts, PoseConfig(), frame=7)
     b = estimate_road_plane(pts, PoseConfig(), frame=7)
     assert np.array_equal(a.normal, b.normal) and a.offset == b.offset
+
+
+def roofs_over_road(seed=0):
+    """A sparse road 1.8 m below the sensor under a denser level layer 0.5 m below it.
+
+    The layer stands for what a horizontal slice 0.3-0.7 m below a real lidar cuts: parked cars'
+    roofs and bonnets, hedges, walls. It holds more points in RANSAC's band than the road.
+    """
+    rng = np.random.default_rng(seed)
+    road = np.c_[rng.uniform(-30, 30, (6000, 2)), rng.normal(-1.8, 0.01, 6000)]
+    layer = np.c_[rng.uniform(-30, 30, (9000, 2)), rng.normal(-0.5, 0.02, 9000)]
+    return np.concatenate([road, layer]).astype(np.float32)
+
+
+def test_the_lowest_surface_wins_over_a_denser_layer_above_the_road():
+    pts = roofs_over_road()
+    plane = estimate_road_plane(pts, PoseConfig())
+    assert plane.ok and plane.height_m == pytest.approx(1.8, abs=0.01)
+    # Counting inliers alone, the layer above the road wins.
+    assert estimate_road_plane(pts, PoseConfig(below_weight=0.0)).height_m == pytest.approx(
+        0.5, abs=0.05
+    )
+
+
+def test_real_pandaset_road_at_the_default_settings(real_root):
+    import warnings
+
+    from adaptlps.preprocess.datasets import open_reader
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the fixture's missing frames
+        reader = open_reader("pandaset", real_root / "pandaset", "002")
+        scans = [reader[i].points for i in range(len(reader))]
+    cfg = PoseConfig()
+    hits = []
+    for points in scans:
+        for seed in range(10):
+            p = estimate_road_plane(points, PoseConfig(seed=seed))
+            hits.append(
+                p.ok
+                and p.inlier_ratio >= cfg.min_inlier_ratio
+                and p.height_m == pytest.approx(1.84, abs=0.1)
+            )
+    # Measured over 20 seeds: 0.80 (the misses are planes a few cm under the road, rejected,
+    # so the scan takes its sequence's median); 0.125 over 40 seeds with inliers-only scoring,
+    # 60 hypotheses and the tight band's share, which the parked cars' roofs or the share check
+    # failed. A sequence needs one plausible scan.
+    assert np.mean(hits) >= 0.65

@@ -57,10 +57,6 @@ target = "kitti"
 [pairs.kitti-to-pandaset]
 source = "kitti"
 target = "pandaset"
-[pose]
-# Road candidates from 1 m below the sensor: at the default 0.3 m the parked cars' roofs along
-# PandaSet's street (0.3-0.7 m below the lidar) outvote the road in most RANSAC draws.
-below_m = 1.0
 [map]
 voxel_m = 0.2
 [raycast]

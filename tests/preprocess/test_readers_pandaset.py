@@ -173,7 +173,8 @@ def test_real_optical_centre_puts_rows_and_road_right(real_data, real_scans):
         lo, hi = np.percentile(el, [0.5, 99.9])
         assert -26 < lo < -20 and 14 < hi < 17  # the Pandar64's field of view, -24.9 to +14.9
         # The road plane is now 1.8 m below (0.22 m below the pose origin: implausible).
-        plane = estimate_road_plane(scan.points, PoseConfig(below_m=1.0), scan.frame)
+        # At the default settings: the parked cars' roofs 0.3-0.7 m below the lidar do not win.
+        plane = estimate_road_plane(scan.points, PoseConfig(), scan.frame)
         assert plane.ok and plane.height_m == pytest.approx(1.84, abs=0.05)
         assert plane.inlier_ratio >= PoseConfig().min_inlier_ratio
 

@@ -98,3 +98,27 @@ def test_config_without_split_keeps_it_empty(tmp_path, kitti_root):
         f'[datasets.k]\nformat = "semantickitti"\nroot = "{kitti_root}"\nsensor = "hdl64"\n'
     )
     assert load_config(path).dataset("k").splits == {}
+
+
+def test_nuscenes_scenes_without_lidarseg_are_unlabelled(tiny_nuscenes):
+    from adaptlps.preprocess.datasets import LABEL_CHECKS
+    from adaptlps.preprocess.datasets.nuscenes import NuScenesReader
+
+    root = tiny_nuscenes.root
+    check = LABEL_CHECKS["nuscenes"]
+    assert check(root, "scene-0001") and check(root, "scene-0002")
+    assert resolve_splits("nuscenes", root, {"train": "all"}) == {
+        "train": ["scene-0001", "scene-0002"]
+    }
+    # One keyframe of scene-0002 loses its lidarseg file: the scene is unlabelled.
+    frames = NuScenesReader(root, "scene-0002").frames
+    segs = [f.lidarseg for f in frames if f.lidarseg is not None]
+    assert segs
+    segs[-1].unlink()
+    assert not check(root, "scene-0002") and check(root, "scene-0001")
+    assert resolve_splits("nuscenes", root, {"train": "all"}) == {"train": ["scene-0001"]}
+    with pytest.raises(DataError, match="scene-0002"):
+        resolve_splits("nuscenes", root, {"train": ["scene-0002"]})
+    assert resolve_splits("nuscenes", root, {"test": "all"}) == {
+        "test": ["scene-0001", "scene-0002"]
+    }
