@@ -58,5 +58,11 @@ def predict_scan(
     image = torch.from_numpy(item["image"])[None]
     if m.adapter is not None:
         image = m.adapter.prepare_target(image)
-    sem, _ = panoptic_of(m.model(image), torch.from_numpy(item["mask"])[None], m.cfg, m.space)
+    sem, _ = panoptic_of(
+        m.model(image),
+        torch.from_numpy(item["mask"])[None],
+        m.cfg,
+        m.space,
+        torch.from_numpy(item["xyz"])[None],
+    )
     return sem[0].numpy()

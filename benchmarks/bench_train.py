@@ -44,10 +44,19 @@ def synthetic_batch(B: int, H: int, W: int, seed: int = 0) -> dict:
             sem[box], inst[box] = SPACE.index("car"), k
         mask = rng.random((H, W)) > 0.1
         sem, inst = np.where(mask, sem, 0), np.where(mask, inst, 0)
-        center, offset = instance_targets(sem, inst, mask, things, 2.0)
         image = np.where(mask, rng.standard_normal((5, H, W)), 0).astype(np.float32)
+        xyz = image[1:4] * 10
+        center, offset = instance_targets(sem, inst, mask, things, 2.0, xyz)
         items.append(
-            dict(image=image, mask=mask, semantic=sem, instance=inst, center=center, offset=offset)
+            dict(
+                image=image,
+                xyz=xyz,
+                mask=mask,
+                semantic=sem,
+                instance=inst,
+                center=center,
+                offset=offset,
+            )
         )
     return {k: torch.from_numpy(np.stack([it[k] for it in items])) for k in items[0]}
 
@@ -57,24 +66,40 @@ def peak_rss_mib() -> float:
 
 
 def bench(
-    model_name: str, device: torch.device, B: int, H: int, W: int, steps: int, amp: bool
+    model_name: str,
+    device: torch.device,
+    B: int,
+    H: int,
+    W: int,
+    steps: int,
+    amp: bool,
+    channels_last: bool = False,
+    cpu_bf16: bool = False,
+    compile: bool = False,
 ) -> dict:
     torch.manual_seed(0)
     cfg = TrainConfig(model=MODEL_PRESETS[model_name])
     model = PanopticNet(cfg.model, SPACE.num_classes).to(device)
+    memory_format = torch.channels_last if channels_last else torch.contiguous_format
+    model = model.to(memory_format=memory_format)
+    forward = torch.compile(model) if compile else model
     opt = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9)
     batch = {k: v.to(device) for k, v in synthetic_batch(B, H, W).items()}
+    batch["image"] = batch["image"].contiguous(memory_format=memory_format)
     weights = torch.ones(SPACE.num_classes, device=device)
     weights[0] = 0
     things = torch.as_tensor(SPACE.thing_mask(), device=device)
-    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp and device.type == "cuda")
+    if device.type == "cuda":
+        autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp)
+    else:
+        autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=cpu_bf16)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
 
     def train_step():
         with autocast:
-            loss, _ = panoptic_loss(model(batch["image"]), batch, weights, things)
+            loss, _ = panoptic_loss(forward(batch["image"]), batch, weights, things)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
         opt.step()
@@ -98,9 +123,14 @@ def bench(
     @torch.no_grad()
     def eval_step():
         with autocast:
-            out = model(batch["image"])
+            out = forward(batch["image"])
         sem, inst = panoptic_from_outputs(
-            out["semantic_logits"], out["center"], out["offset"], SPACE.things, mask=batch["mask"]
+            out["semantic_logits"],
+            out["center"],
+            out["offset"],
+            SPACE.things,
+            mask=batch["mask"],
+            xyz=batch["xyz"],
         )
         m = batch["mask"].cpu().numpy()
         sem, inst = sem.cpu().numpy(), inst.cpu().numpy()
@@ -126,6 +156,9 @@ def bench(
         "parameters": count_parameters(model),
         "input": f"{B}x5x{H}x{W}",
         "amp": bool(amp and device.type == "cuda"),
+        "cpu_bf16": cpu_bf16,
+        "channels_last": channels_last,
+        "compile": compile,
         "train_s_per_step": round(train_s, 4),
         "train_cpu_s_per_step": round(train_cpu, 4),
         "train_it_per_s": round(1 / train_s, 3),
@@ -168,6 +201,11 @@ def main() -> None:
     parser.add_argument("--shards", default=None, help="also time the loader on these stores")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--json", default=None)
+    parser.add_argument(
+        "--cpu-options",
+        action="store_true",
+        help="CPU: also time each of 1 thread, channels_last, bf16 autocast and torch.compile",
+    )
     args = parser.parse_args()
     use_cuda = args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available())
     device = torch.device("cuda" if use_cuda else "cpu")
@@ -175,6 +213,25 @@ def main() -> None:
         bench(args.model, device, args.batch, args.height, w, args.steps, not args.no_amp)
         for w in args.widths
     ]
+    if args.cpu_options and device.type == "cpu":
+        w = args.widths[0]
+        for option in ("channels_last", "cpu_bf16", "compile"):
+            rows.append(
+                bench(
+                    args.model,
+                    device,
+                    args.batch,
+                    args.height,
+                    w,
+                    args.steps,
+                    False,
+                    **{option: True},
+                )
+            )
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        rows.append(bench(args.model, device, args.batch, args.height, w, args.steps, False))
+        torch.set_num_threads(threads)
     if args.shards:
         rows.append(bench_loader(args.shards, args.workers, 20))
     for row in rows:

@@ -45,6 +45,7 @@ from torch import nn
 
 from adaptlps.shared.errors import ConfigError
 from adaptlps.shared.labels import label_space
+from adaptlps.train.calibration import DomainStatistics
 from adaptlps.train.ot import fsot_cost, ms_fsot_loss
 from adaptlps.train.sampling import (
     curriculum_sample,
@@ -384,6 +385,9 @@ class Adapter(nn.Module):
             "top_k": int(_cfg(cfg, "top_k", 100)),
         }
         self.imn = IntensityMappingNet(int(_cfg(cfg, "imn_width", 16))) if self.use_imn else None
+        # Target batch-norm statistics (target_bn = "domain"); build_adapter sets them, since
+        # they follow the model's layers.
+        self.target_stats: DomainStatistics | None = None
         self._mapped = None  # (image, mask, mapped image) of the last prepare_target
         self.domain_heads = None
         if self.method == "udabp":
@@ -443,7 +447,8 @@ class Adapter(nn.Module):
         Returns:
             (loss scalar, logs of floats).
         """
-        tgt_batch = {"image": tgt_batch["image"], "mask": tgt_batch["mask"]}  # never labels
+        # never labels: the image, the valid pixels and their points
+        tgt_batch = {k: tgt_batch[k] for k in ("image", "mask", "xyz") if k in tgt_batch}
         progress = min(max(float(progress), 0.0), 1.0)
         device = src_out["pre_logits"].device
         loss = torch.zeros((), device=device)
@@ -483,7 +488,7 @@ class Adapter(nn.Module):
             self.imn.fit_affine(raw_i, goal)
         return _intensity_loss(tgt_i.float(), goal)
 
-    def _target_labels(self, tgt_out, mask):
+    def _target_labels(self, tgt_out, mask, xyz=None):
         # The network's own panoptic predictions (no gradient); semantic-only needs classes only.
         with torch.no_grad():
             logits = tgt_out["semantic_logits"].detach().float()
@@ -500,6 +505,7 @@ class Adapter(nn.Module):
                 tgt_out["offset"].detach(),
                 self.things,
                 mask=mask,
+                xyz=xyz,
                 **self.postprocess,
             )
 
@@ -521,7 +527,9 @@ class Adapter(nn.Module):
 
     def _ms_fsot(self, src_out, tgt_out, src_batch, tgt_batch, progress):
         if self.ias:
-            tgt_sem, tgt_inst = self._target_labels(tgt_out, tgt_batch["mask"])
+            tgt_sem, tgt_inst = self._target_labels(
+                tgt_out, tgt_batch["mask"], tgt_batch.get("xyz")
+            )
         else:
             tgt_sem = tgt_inst = torch.zeros_like(tgt_batch["mask"], dtype=torch.long)
         src_sem, src_inst = src_batch["semantic"], src_batch["instance"]
@@ -636,7 +644,10 @@ def build_adapter(cfg, model: nn.Module) -> Adapter | None:
     if channels is None:
         channels = _probe_channels(model)
     things = label_space(_cfg(cfg, "label_space", "challenge16")).things
-    return Adapter(cfg, dict(channels), things)
+    adapter = Adapter(cfg, dict(channels), things)
+    if _cfg(cfg, "target_bn", "batch") == "domain":
+        adapter.target_stats = DomainStatistics(model)
+    return adapter
 
 
 def _probe_channels(model: nn.Module) -> dict[int, int]:

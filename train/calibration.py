@@ -14,6 +14,8 @@ about half a full pass per layer.
 
 from __future__ import annotations
 
+import contextlib
+import copy
 from collections.abc import Callable, Iterable
 
 import torch
@@ -21,7 +23,7 @@ from torch import nn
 
 from adaptlps.shared.errors import AdaptLPSError
 
-__all__ = ["batch_norm_layers", "recalibrate_bn"]
+__all__ = ["DomainStatistics", "batch_norm_layers", "recalibrate_bn"]
 
 _BN = nn.modules.batchnorm._BatchNorm
 
@@ -168,3 +170,71 @@ def _recalibrate_one(model: nn.Module, layer: _BN, images: Iterable, early_exit:
         if handle is not None:
             handle.remove()
         layer.eval()
+
+
+class DomainStatistics(nn.Module):
+    """Target running statistics of every batch-norm layer (domain-specific batch norm).
+
+    One batch-norm regime for target features: in training, a target batch is normalised by its
+    own statistics (train mode) and moves these running statistics, never the source's; at
+    evaluation on the target, ``applied_to`` copies them into a model, so every layer normalises
+    target features with target statistics, as they were normalised when the losses saw them.
+    The affine parameters stay shared. Started from the model's (source) statistics, so an
+    adaptation run fine-tuned from a source-only model starts from what it evaluated with.
+
+    Args:
+        model: the network whose batch-norm layers (``batch_norm_layers`` order) it follows.
+    """
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        layers = batch_norm_layers(model)
+        for k, layer in enumerate(layers):
+            self.register_buffer(f"mean_{k}", layer.running_mean.detach().clone())
+            self.register_buffer(f"var_{k}", layer.running_var.detach().clone())
+        self.count = len(layers)
+
+    def reset_from(self, model: nn.Module) -> None:
+        """Start again from the model's current running statistics (after ``init_from``)."""
+        with torch.no_grad():
+            for k, layer in enumerate(self._layers(model)):
+                getattr(self, f"mean_{k}").copy_(layer.running_mean)
+                getattr(self, f"var_{k}").copy_(layer.running_var)
+
+    def _layers(self, model: nn.Module) -> list[_BN]:
+        layers = batch_norm_layers(model)
+        if len(layers) != self.count:
+            raise AdaptLPSError(
+                f"DomainStatistics: {self.count} batch-norm layers recorded, "
+                f"the model has {len(layers)}"
+            )
+        return layers
+
+    @contextlib.contextmanager
+    def swapped_in(self, model: nn.Module):
+        """Within the block the model's batch norms read and update these statistics.
+
+        The layers' buffers are re-pointed (not copied), so a training forward updates the
+        target statistics in place and the source ones are untouched; the batch counters are
+        put back afterwards.
+        """
+        layers = self._layers(model)
+        saved = [(m.running_mean, m.running_var, m.num_batches_tracked.clone()) for m in layers]
+        for k, m in enumerate(layers):
+            m.running_mean = getattr(self, f"mean_{k}")
+            m.running_var = getattr(self, f"var_{k}")
+        try:
+            yield
+        finally:
+            for m, (mean, var, count) in zip(layers, saved, strict=True):
+                m.running_mean, m.running_var = mean, var
+                m.num_batches_tracked.copy_(count)
+
+    @torch.no_grad()
+    def applied_to(self, model: nn.Module) -> nn.Module:
+        """A copy of ``model`` whose batch norms hold the target statistics (for evaluation)."""
+        target = copy.deepcopy(model)
+        for k, m in enumerate(self._layers(target)):
+            m.running_mean.copy_(getattr(self, f"mean_{k}"))
+            m.running_var.copy_(getattr(self, f"var_{k}"))
+        return target

@@ -78,7 +78,16 @@ def load_checkpoint(path: str | Path) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unpickling failure means a bad file
-        raise DataError(path, f"not a readable checkpoint ({type(err).__name__}: {err})") from None
+        # torch's own messages run to a page of advice about weights_only: say what it means.
+        if "pickl" in type(err).__name__.lower() or "weights only" in str(err).lower():
+            reason = "not a torch file, or one holding objects other than tensors"
+        elif isinstance(err, OSError | EOFError | RuntimeError):
+            reason = "truncated or damaged"
+        else:
+            reason = (str(err).strip().splitlines() or [""])[0][:160]
+        raise DataError(
+            path, f"not a readable checkpoint: {reason} ({type(err).__name__})"
+        ) from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise DataError(path, f"not an adaptlps checkpoint (format {FORMAT!r} expected)")
     return state

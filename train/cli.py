@@ -6,6 +6,7 @@ on CPU, NCCL on GPUs).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -15,7 +16,13 @@ import click
 
 from adaptlps.shared.errors import AdaptLPSError
 from adaptlps.shared.labels import label_space
-from adaptlps.train.config import METHODS, TrainConfig, apply_overrides
+from adaptlps.train.config import (
+    METHODS,
+    MODEL_PRESETS,
+    TrainConfig,
+    apply_overrides,
+    model_named,
+)
 
 
 def _fail(err: AdaptLPSError) -> None:
@@ -52,6 +59,7 @@ def train_main(shards_dir, method, config_file, overrides, resume, stop_at_step)
         cfg = TrainConfig.load(config_file, overrides)
         if method is not None:
             cfg = apply_overrides(cfg, [f"method={method}"])
+        cfg = _device_preset(cfg, config_file, overrides)
         result = train(cfg, shards_dir, resume=resume, stop_at_step=stop_at_step)
     except AdaptLPSError as err:
         _fail(err)
@@ -62,6 +70,22 @@ def train_main(shards_dir, method, config_file, overrides, resume, stop_at_step)
             f"{cfg.selection[1]} {result.best_value:.4f} at epoch {result.best_epoch}; "
             f"checkpoints in {result.out_dir}"
         )
+    if result.learning:
+        from adaptlps.train.diagnostics import format_report
+
+        click.echo(f"{cfg.method}: what the run learned\n{format_report(result.learning)}")
+
+
+def _device_preset(cfg: TrainConfig, config_file, overrides) -> TrainConfig:
+    # On CUDA the GPU model preset, unless the config or an override names the model.
+    if model_named(config_file, overrides) or cfg.device == "cpu":
+        return cfg
+    import torch
+
+    if not torch.cuda.is_available():
+        return cfg
+    click.echo("adaptlps-train: CUDA found, using the gpu model preset (set model=cpu to keep it)")
+    return dataclasses.replace(cfg, model=MODEL_PRESETS["gpu"])
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

@@ -28,8 +28,11 @@ from adaptlps.shared.labels import LABEL_SPACES
 METHODS = ("source-only", "adaptlps", "gca", "udabp", "oracle")
 ADAPT_METHODS = ("adaptlps", "gca", "udabp")
 SOURCES = ("auto", "virtual", "source")
-OPTIMIZERS = ("sgd", "adam")
-TARGET_BN = ("batch", "mixed")
+OPTIMIZERS = ("sgd", "adam", "adamw")
+SCHEDULES = ("step", "cosine")
+OFFSETS = ("metric", "pixel")
+CENTER_LOSSES = ("focal", "bce", "mse")
+TARGET_BN = ("batch", "mixed", "domain")
 SPLITS = ("source_val", "target_val")
 METRICS = ("PQ", "SQ", "RQ", "mIoU", "PQ_dagger", "PQ_th", "PQ_st")
 # Keys that may differ between a checkpoint and the config resuming it: they change where and how
@@ -49,6 +52,8 @@ class ModelConfig:
             (narrower, because full-resolution convolutions dominate the cost).
         stage_mults: width multipliers of the encoder stages at output strides 2..32.
         row_stride_cap: the largest downsampling along the rows (range images are 32-64 rows).
+        instance_decoder: the centre and offset heads get their own decoder levels at strides
+            2 and 1 instead of sharing the semantic head's.
     """
 
     width: int = 16
@@ -57,6 +62,7 @@ class ModelConfig:
     head_width: int = 16
     stage_mults: tuple[int, ...] = (1, 2, 3, 4, 4)
     row_stride_cap: int = 4
+    instance_decoder: bool = False
 
     def __post_init__(self):
         if min(self.width, self.depth, self.decoder_width, self.head_width) < 1:
@@ -82,7 +88,7 @@ class TrainConfig:
 
     Groups: method and its components (used by adapt.py / calibration.py), data, model,
     optimisation, schedule and selection, losses, post-processing, evaluation, runtime.
-    ``lr=None`` means the optimiser's default (SGD 0.07, Adam 1e-4).
+    ``lr=None`` means the optimiser's default (SGD 0.07, Adam 1e-4, AdamW 2e-3).
     """
 
     # --- method (DESIGN.md section 7) ---
@@ -106,9 +112,12 @@ class TrainConfig:
     imn_weight: float = 1.0  # 1-D OT loss of mapped target vs source intensities (0: paper's)
     imn_width: int = 16
     imn_lr_scale: float = 10.0  # IMN's learning rate = this x the run's (it starts at identity)
-    # How target batches pass the batch norms in training: "batch" normalises them with their own
-    # statistics and leaves the running (source) statistics alone; "mixed" lets them move the
-    # running statistics too, which mixes the domains in what evaluation uses.
+    # How target batches pass the batch norms: "batch" normalises them with their own statistics
+    # in training and leaves the running (source) statistics alone, so evaluation normalises
+    # target features with source statistics; "mixed" lets them move the running statistics
+    # too, which mixes the domains in what evaluation uses; "domain" keeps target running
+    # statistics of every layer (calibration.DomainStatistics) that target batches move in
+    # training and that evaluation on the target uses: one regime in both.
     target_bn: str = "batch"
     gca_weight: float = 1.0
     gca_samples: int = 2048  # feature samples per domain for the correlation matrices
@@ -130,6 +139,9 @@ class TrainConfig:
     crop_width: int = 768  # random horizontal crops in training; evaluation uses full width
     flip: bool = True
     center_sigma: float = 2.0  # pixels, of the Gaussian centre heatmap targets
+    # Instance offsets: "metric" = 3D offsets to the instance's mean point in metres (one scale
+    # for an object near or far); "pixel" = (row, col) offsets in pixels (Panoptic-DeepLab).
+    offsets: str = "metric"
     # --- model ---
     model: ModelConfig = field(default_factory=ModelConfig)
     # --- optimisation ---
@@ -137,9 +149,13 @@ class TrainConfig:
     lr: float | None = None
     momentum: float = 0.9
     weight_decay: float = 1e-4
+    # "step": SGD x lr_gamma at lr_milestones, Adam x adam_epoch_decay per epoch; "cosine": from
+    # the base lr to lr_final x base lr along half a cosine over the run (any optimiser).
+    lr_schedule: str = "step"
     lr_milestones: tuple[float, ...] = (0.6, 0.85)  # SGD: x lr_gamma at these fractions of steps
     lr_gamma: float = 0.1
     adam_epoch_decay: float = 0.99  # Adam: lr x this after each epoch
+    lr_final: float = 0.01
     warmup_steps: int = 0
     grad_clip: float = 10.0  # max gradient norm; 0 = off
     # --- schedule and model selection ---
@@ -152,8 +168,11 @@ class TrainConfig:
     select_on_target_labels: bool = False  # allow target_val selection (leaks target labels)
     # --- losses ---
     lovasz_weight: float = 1.0
+    # "focal": the penalty-reduced focal loss of CenterNet on the Gaussian targets (confident
+    # peaks); "bce": binary cross-entropy on them; "mse": Panoptic-DeepLab's squared error x 200.
+    center_loss: str = "focal"
     center_weight: float = 1.0
-    offset_weight: float = 0.1
+    offset_weight: float = 1.0  # per metre (metric offsets) or per pixel (pixel offsets: 0.1)
     class_weight_power: float = 0.5  # class weights = (frequency + 1e-3) ** -power
     # --- post-processing and evaluation ---
     center_threshold: float = 0.1
@@ -178,6 +197,9 @@ class TrainConfig:
         _check_choice("source", self.source, SOURCES)
         _check_choice("optimizer", self.optimizer, OPTIMIZERS)
         _check_choice("target_bn", self.target_bn, TARGET_BN)
+        _check_choice("lr_schedule", self.lr_schedule, SCHEDULES)
+        _check_choice("offsets", self.offsets, OFFSETS)
+        _check_choice("center_loss", self.center_loss, CENTER_LOSSES)
         if self.imn_lr_scale <= 0:
             raise ConfigError(f"imn_lr_scale must be positive, got {self.imn_lr_scale}")
         _check_choice("label_space", self.label_space, tuple(LABEL_SPACES))
@@ -226,7 +248,7 @@ class TrainConfig:
         """The learning rate at the start of the run."""
         if self.lr is not None:
             return self.lr
-        return 0.07 if self.optimizer == "sgd" else 1e-4
+        return 0.07 if self.optimizer == "sgd" else 1e-4 if self.optimizer == "adam" else 2e-3
 
     @property
     def adapts(self) -> bool:
@@ -295,6 +317,18 @@ def apply_overrides(cfg: TrainConfig, overrides: typing.Sequence[str]) -> TrainC
         else:
             data[key] = value
     return TrainConfig.from_dict(data, where="--set")
+
+
+def model_named(path: str | Path | None, overrides: typing.Sequence[str]) -> bool:
+    """Whether a config file or an override sets the model (else the device picks a preset)."""
+    if any(o.partition("=")[0].strip().partition(".")[0] == "model" for o in overrides):
+        return True
+    if path is None:
+        return False
+    try:
+        return "model" in tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError):
+        return False  # TrainConfig.load has already reported a bad file
 
 
 def _parse_value(text: str):

@@ -330,34 +330,62 @@ def compute_stats(
 
 
 def instance_targets(
-    semantic: np.ndarray, instance: np.ndarray, mask: np.ndarray, things: np.ndarray, sigma: float
+    semantic: np.ndarray,
+    instance: np.ndarray,
+    mask: np.ndarray,
+    things: np.ndarray,
+    sigma: float,
+    xyz: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Centre heatmap and offset targets of one range image (Panoptic-DeepLab style).
+    """Centre heatmap and offset targets of one range image.
 
-    Every thing pixel with an instance id belongs to its (class, instance) segment; the segment's
-    centre is the mean (row, col) of its pixels.
+    Every thing pixel with an instance id belongs to its (class, instance) segment.
+
+    Pixel offsets (``xyz`` None, Panoptic-DeepLab): the segment's centre is the mean (row, col)
+    of its pixels, and the offset is centre minus pixel in pixels. On a range image these are
+    poorly posed: a car at 5 m spans 80 columns, one at 40 m 10, so the same object asks for
+    offsets that differ eightfold with its range.
+
+    Metric offsets (``xyz`` given, after Milioto et al. / BonnetalPS): the centre is the mean
+    3D point of the segment and the offset is centre minus the pixel's point, in metres; it
+    depends on the object's size only. The heatmap peak sits on the segment's pixel whose point
+    lies nearest the 3D centre, so the peak pixel always belongs to the object and its own
+    predicted offset locates the centre in post-processing.
 
     Args:
         semantic, instance: (H, W) labels; mask: (H, W) bool; things: (C,) bool thing classes.
         sigma: Gaussian standard deviation in pixels.
+        xyz: (3, H, W) float, the points of the pixels (sensor frame, metres), or None.
 
     Returns:
         center (1, H, W) float32: max over instances of a Gaussian at each centre (1 at it);
-        offset (2, H, W) float32: centre minus pixel (rows, cols) on instance pixels, else 0.
+        offset (2 or 3, H, W) float32: (rows, cols) in pixels, or (x, y, z) in metres with
+        ``xyz``, on instance pixels, else 0.
     """
     H, W = semantic.shape
+    dims = 2 if xyz is None else 3
     center = np.zeros((1, H, W), np.float32)
-    offset = np.zeros((2, H, W), np.float32)
+    offset = np.zeros((dims, H, W), np.float32)
     sel = mask & things[semantic] & (instance > 0)
     if not sel.any():
         return center, offset
     rows, cols = np.nonzero(sel)
     key = (instance[sel].astype(np.int64) << 8) | semantic[sel].astype(np.int64)
     _, seg, counts = np.unique(key, return_inverse=True, return_counts=True)
-    c_row = np.bincount(seg, rows) / counts
-    c_col = np.bincount(seg, cols) / counts
-    offset[0, rows, cols] = c_row[seg] - rows
-    offset[1, rows, cols] = c_col[seg] - cols
+    if xyz is None:
+        c_row = np.bincount(seg, rows) / counts
+        c_col = np.bincount(seg, cols) / counts
+        offset[0, rows, cols] = c_row[seg] - rows
+        offset[1, rows, cols] = c_col[seg] - cols
+    else:
+        points = xyz[:, rows, cols].astype(np.float64)  # (3, N)
+        centroid = np.stack([np.bincount(seg, p) / counts for p in points])  # (3, K)
+        offset[:, rows, cols] = centroid[:, seg] - points
+        # The peak pixel of each segment: its point nearest the centroid (one lexsort).
+        dist = ((centroid[:, seg] - points) ** 2).sum(0)
+        first = np.lexsort((dist, seg))
+        starts = np.searchsorted(seg[first], np.arange(len(counts)))
+        c_row, c_col = rows[first[starts]].astype(np.float64), cols[first[starts]].astype(float)
     # Separable Gaussians: (K, H) x (K, W) -> max over K of their outer products.
     g_row = np.exp(-((np.arange(H)[None] - c_row[:, None]) ** 2) / (2 * sigma**2))
     g_col = np.exp(-((np.arange(W)[None] - c_col[:, None]) ** 2) / (2 * sigma**2))
@@ -376,6 +404,7 @@ class ShardSet:
         flip: random horizontal flips in training.
         sigma: centre heatmap sigma in pixels.
         with_points: also return the per-point arrays (evaluation on every point).
+        offsets: ``metric`` (3D offsets in metres) or ``pixel`` targets (``instance_targets``).
     """
 
     def __init__(
@@ -387,8 +416,10 @@ class ShardSet:
         flip: bool = True,
         sigma: float = 2.0,
         with_points: bool = False,
+        offsets: str = "metric",
     ):
         self.stores = tuple(stores)
+        self.metric = offsets == "metric"
         self.stats = stats
         self.things = space.thing_mask()
         self.crop_width = crop_width
@@ -413,17 +444,18 @@ class ShardSet:
         """Scan ``index``, augmented with ``rng`` (None: full width, no flip).
 
         Returns:
-            A dict of numpy arrays: image (5, H, W) float32, mask (H, W) bool, semantic and
-            instance (H, W) int64, center (1, H, W), offset (2, H, W), index; with points also
+            A dict of numpy arrays: image (5, H, W) float32 (normalised), xyz (3, H, W) float32
+            (the points in metres, 0 outside the mask), mask (H, W) bool, semantic and instance
+            (H, W) int64, center (1, H, W), offset (3 or 2, H, W), index; with points also
             point_row, point_col (N,) int64 and point_semantic, point_instance (N,) int64.
         """
         group, i = self._locate(index)
-        image = np.asarray(group["range_image"][i], np.float32)
-        mask = np.asarray(group["mask"][i], bool)
-        semantic = np.asarray(group["semantic"][i], np.int64)
-        instance = np.asarray(group["instance"][i], np.int64)
+        where = self.stores[int(np.searchsorted(self.offsets, index, side="right") - 1)].path
+        image = _read(group, "range_image", i, where, np.float32)
+        mask = _read(group, "mask", i, where, bool)
+        semantic = _read(group, "semantic", i, where, np.int64)
+        instance = _read(group, "instance", i, where, np.int64)
         if semantic.size and semantic.max() >= len(self.things):
-            where = self.stores[int(np.searchsorted(self.offsets, index, side="right") - 1)].path
             raise DataError(where, f"scan {i}: class id {semantic.max()} outside the label space")
         W = mask.shape[1]
         if rng is not None:
@@ -436,13 +468,17 @@ class ShardSet:
                 cols = slice(c0, c0 + self.crop_width)
                 image, mask = image[:, :, cols], mask[:, cols]
                 semantic, instance = semantic[:, cols], instance[:, cols]
+        xyz = np.where(mask[None], image[1:4], 0).astype(np.float32)  # metres, after the flip
         image = (image - self.stats.mean[:, None, None]) / self.stats.std[:, None, None]
         image = np.where(mask[None], image, 0).astype(np.float32)
         semantic = np.where(mask, semantic, 0)
         instance = np.where(mask, instance, 0)
-        center, offset = instance_targets(semantic, instance, mask, self.things, self.sigma)
+        center, offset = instance_targets(
+            semantic, instance, mask, self.things, self.sigma, xyz if self.metric else None
+        )
         out = {
             "image": image,
+            "xyz": xyz,
             "mask": mask,
             "semantic": semantic,
             "instance": instance,
@@ -451,10 +487,25 @@ class ShardSet:
             "index": index,
         }
         if self.with_points and rng is None:
-            lo, hi = (int(v) for v in group["point_offset"][i : i + 2])
+            lo, hi = (int(v) for v in _read(group, "point_offset", slice(i, i + 2), where))
             for name in ("point_row", "point_col", "point_semantic", "point_instance"):
-                out[name] = np.asarray(group[name][lo:hi], np.int64)
+                out[name] = _read(group, name, slice(lo, hi), where, np.int64)
         return out
+
+
+def _read(group: zarr.Group, name: str, index, where: Path, dtype=None) -> np.ndarray:
+    # One line naming the store, the array and the scan for a damaged chunk, instead of the
+    # codec's traceback from inside zarr.
+    try:
+        return np.asarray(group[name][index], dtype)
+    except KeyError:
+        raise DataError(where, f"no array {name!r} (not a complete shard store)") from None
+    except Exception as err:  # noqa: BLE001 - a codec or I/O failure means a damaged chunk
+        what = f"scan {index}" if isinstance(index, int) else f"entries {index.start}:{index.stop}"
+        first = (str(err).strip().splitlines() or [""])[0][:120]
+        raise DataError(
+            where, f"{name}, {what}: damaged chunk, cannot decode ({type(err).__name__}: {first})"
+        ) from None
 
 
 def _group(path) -> zarr.Group:
@@ -565,11 +616,13 @@ def train_loader(
     start_step: int = 0,
     rank: int = 0,
     world: int = 1,
+    pin_memory: bool = False,
 ) -> torch.utils.data.DataLoader:
     """The loader of a whole run: batches of ``{"source": batch, "target": batch?}``.
 
-    Each side is a dict of tensors: image (B, 5, h, w) float32, mask (B, h, w) bool, semantic
-    and instance (B, h, w) int64, center (B, 1, h, w), offset (B, 2, h, w), index (B,).
+    Each side is a dict of tensors: image (B, 5, h, w) float32, xyz (B, 3, h, w), mask (B, h, w)
+    bool, semantic and instance (B, h, w) int64, center (B, 1, h, w), offset (B, 3 or 2, h, w),
+    index (B,).
     """
     sampler = RunSampler(
         len(train),
@@ -582,16 +635,26 @@ def train_loader(
         rank,
         world,
     )
-    return _loader(PairedDataset(train, target), sampler, cfg.batch_size, cfg.workers)
+    return _loader(
+        PairedDataset(train, target), sampler, cfg.batch_size, cfg.workers, pin_memory=pin_memory
+    )
 
 
-def eval_loader(shards: ShardSet, batch_size: int, workers: int) -> torch.utils.data.DataLoader:
-    """Every scan of a ShardSet in order, full width, no augmentation (``batch["source"]``)."""
+def eval_loader(
+    shards: ShardSet, batch_size: int, workers: int, persistent: bool = False
+) -> torch.utils.data.DataLoader:
+    """Every scan of a ShardSet in order, full width, no augmentation (``batch["source"]``).
+
+    ``persistent``: the worker processes outlive each pass, so a run that evaluates every
+    epoch with one loader does not start new workers each time.
+    """
     keys = [(i, -1, None, None) for i in range(len(shards))]
-    return _loader(PairedDataset(shards), keys, batch_size, workers)
+    return _loader(PairedDataset(shards), keys, batch_size, workers, persistent=persistent)
 
 
-def _loader(dataset, sampler, batch_size: int, workers: int) -> torch.utils.data.DataLoader:
+def _loader(
+    dataset, sampler, batch_size: int, workers: int, pin_memory=False, persistent=False
+) -> torch.utils.data.DataLoader:
     return torch.utils.data.DataLoader(
         dataset,
         batch_size=batch_size,
@@ -602,6 +665,7 @@ def _loader(dataset, sampler, batch_size: int, workers: int) -> torch.utils.data
         # A private generator: creating the iterator must not advance the global torch RNG
         # (the adapter samples from it), or a resumed run would diverge.
         generator=torch.Generator(),
-        persistent_workers=False,
+        pin_memory=pin_memory,
+        persistent_workers=persistent and workers > 0,
         prefetch_factor=4 if workers else None,
     )

@@ -48,9 +48,10 @@ from adaptlps.train.data import (
     select_stores,
     train_loader,
 )
+from adaptlps.train.diagnostics import learning_report
 from adaptlps.train.losses import panoptic_loss
 from adaptlps.train.metrics import PanopticEvaluator
-from adaptlps.train.model import PanopticNet
+from adaptlps.train.model import build_model
 from adaptlps.train.postprocess import panoptic_from_outputs, to_points
 
 
@@ -65,15 +66,22 @@ class TrainResult:
     best_epoch: int
     stopped_early: bool
     history: list[dict] = field(default_factory=list)
+    learning: dict = field(default_factory=dict)  # diagnostics.learning_report
 
 
 def lr_at(cfg: TrainConfig, step: int, total_steps: int, steps_per_epoch: int) -> float:
     """The learning rate of a step (a pure function of the step).
 
-    SGD: x ``lr_gamma`` at each of ``lr_milestones`` (fractions of the run); Adam: x
-    ``adam_epoch_decay`` per epoch; both with a linear warm-up over ``warmup_steps``.
+    ``step`` schedule: SGD x ``lr_gamma`` at each of ``lr_milestones`` (fractions of the run);
+    Adam(W) x ``adam_epoch_decay`` per epoch. ``cosine``: half a cosine from the base lr to
+    ``lr_final`` x it over the steps after the warm-up. All with a linear warm-up over
+    ``warmup_steps``.
     """
-    if cfg.optimizer == "sgd":
+    if cfg.lr_schedule == "cosine":
+        span = max(total_steps - cfg.warmup_steps, 1)
+        t = min(max(step - cfg.warmup_steps, 0) / span, 1.0)
+        factor = cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * t))
+    elif cfg.optimizer == "sgd":
         factor = cfg.lr_gamma ** sum(step >= m * total_steps for m in cfg.lr_milestones)
     else:
         factor = cfg.adam_epoch_decay ** (step // steps_per_epoch)
@@ -132,11 +140,19 @@ def train(
         if state or init
         else compute_stats(stores.train, space, cfg.class_weight_power)
     )
-    train_set = ShardSet(stores.train, stats, space, cfg.crop_width, cfg.flip, cfg.center_sigma)
+    train_set = ShardSet(
+        stores.train, stats, space, cfg.crop_width, cfg.flip, cfg.center_sigma, offsets=cfg.offsets
+    )
     target_set = None
     if cfg.adapts:
         target_set = ShardSet(
-            stores.target_train, stats, space, cfg.crop_width, cfg.flip, cfg.center_sigma
+            stores.target_train,
+            stats,
+            space,
+            cfg.crop_width,
+            cfg.flip,
+            cfg.center_sigma,
+            offsets=cfg.offsets,
         )
     steps_per_epoch = cfg.steps_per_epoch or len(train_set) // (cfg.batch_size * world)
     if steps_per_epoch == 0:
@@ -151,6 +167,10 @@ def train(
         "target_val": ShardSet(stores.target_val, stats, space, with_points=cfg.eval_on_points),
     }
     val_sets = {k: v for k, v in val_sets.items() if len(v)}
+    val_loaders = {
+        k: eval_loader(v, cfg.eval_batch_size, cfg.workers, persistent=True)
+        for k, v in val_sets.items()
+    }
     calibration_set = None
     if cfg.calibrates and "target_val" in val_sets:
         if not stores.target_train:
@@ -163,7 +183,10 @@ def train(
         )
 
     # 3. Model, adapter, optimiser; then resume.
-    model = PanopticNet(cfg.model, space.num_classes).to(device)
+    model = build_model(cfg, space.num_classes).to(device)
+    if world > 1 and device.type == "cuda":
+        # One set of batch statistics across the ranks' slices of each batch.
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     adapter = _build_adapter(cfg, model, device)
     groups = _param_groups(cfg, model, adapter)
     params = [p for g in groups for p in g["params"]]
@@ -171,8 +194,12 @@ def train(
         optimizer = torch.optim.SGD(
             groups, lr=cfg.base_lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay
         )
-    else:
+    elif cfg.optimizer == "adam":
         optimizer = torch.optim.Adam(
+            groups, lr=cfg.base_lr, betas=(0.9, 0.99), weight_decay=cfg.weight_decay
+        )
+    else:
+        optimizer = torch.optim.AdamW(
             groups, lr=cfg.base_lr, betas=(0.9, 0.99), weight_decay=cfg.weight_decay
         )
     class_weights = torch.as_tensor(stats.class_weights, device=device)
@@ -181,6 +208,8 @@ def train(
     early = {"best": -math.inf, "best_epoch": 0, "bad": 0}
     if init is not None:
         restore_module(model, init["model"], "model", Path(cfg.init_from))
+        if getattr(adapter, "target_stats", None) is not None:
+            adapter.target_stats.reset_from(model)
     if state:
         restore_module(model, state["model"], "model", last_path)
         if adapter is not None and state["adapter"] is not None:
@@ -189,8 +218,24 @@ def train(
         step, history, early = state["step"], list(state["history"]), dict(state["early_stop"])
         restore_rng(state)
     start_step = step
+    # The weights the run started from, for the learned-ness report (kept beside the
+    # checkpoints, so a resumed run still compares against its true start).
+    initial_path = out_dir / "initial.pt"
+    if rank == 0 and not resume:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        torch.save(
+            {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}, initial_path
+        )
     loader = train_loader(
-        train_set, target_set, cfg, steps_per_epoch, total_steps, start_step, rank, world
+        train_set,
+        target_set,
+        cfg,
+        steps_per_epoch,
+        total_steps,
+        start_step,
+        rank,
+        world,
+        pin_memory=device.type == "cuda",
     )
     batches = iter(loader)
     log = _JsonlLog(out_dir / "metrics.jsonl") if rank == 0 else _NullLog()
@@ -232,14 +277,15 @@ def train(
                 if epoch % cfg.eval_every == 0 or last_step:
                     results = {
                         name: evaluate(
-                            _calibrated(model, adapter, calibration_set, cfg, device)
-                            if name == "target_val" and calibration_set is not None
+                            _target_model(model, adapter, calibration_set, cfg, device)
+                            if name == "target_val"
                             else model,
                             shards,
                             cfg,
                             space,
                             device,
                             adapter=adapter if name == "target_val" else None,
+                            loader=val_loaders[name],
                         )
                         for name, shards in val_sets.items()
                     }
@@ -271,7 +317,7 @@ def train(
                     if improved:
                         checkpoint(best_path)
                 checkpoint(last_path)
-            stop = _broadcast_flag(stop, world)
+            stop = _broadcast_flag(stop, world, device)
             running, t_epoch, step_seconds = {}, time.perf_counter(), 0.0
             model.train()
             if stop:
@@ -303,9 +349,10 @@ def train(
                 cfg.center_weight,
                 cfg.offset_weight,
                 cfg.semantic_only,
+                center_kind=cfg.center_loss,
             )
             if adapter is not None:
-                with _running_stats_kept(model, cfg.target_bn == "batch"):
+                with _target_batch_norm(model, adapter, cfg):
                     target_out = model(adapter.prepare_target(target["image"]))
                 adapt_loss, adapt_logs = adapter.loss(
                     source_out, target_out, source, target, progress=step / total_steps
@@ -337,6 +384,9 @@ def train(
         stopped_early,
         history,
     )
+    if rank == 0 and initial_path.exists():
+        initial = torch.load(initial_path, map_location="cpu", weights_only=True)
+        result.learning = learning_report(cfg.method, history, initial, model.state_dict())
     if rank == 0 and (step == total_steps or stopped_early):
         (out_dir / "result.json").write_text(json.dumps(_jsonable(result.__dict__), indent=2))
     if own_group:
@@ -352,6 +402,7 @@ def evaluate(
     space: LabelSpace,
     device: torch.device,
     adapter: torch.nn.Module | None = None,
+    loader: torch.utils.data.DataLoader | None = None,
 ) -> dict:
     """PQ, SQ, RQ and IoU of a model on every scan of a ShardSet.
 
@@ -361,6 +412,7 @@ def evaluate(
 
     Args:
         adapter: when given, images go through ``adapter.prepare_target`` (target data).
+        loader: ``eval_loader(shards)`` to reuse (a run's persistent one); default: a new one.
 
     Returns:
         ``PanopticEvaluator.compute()``.
@@ -379,14 +431,16 @@ def evaluate(
         if cfg.amp and device.type == "cuda"
         else contextlib.nullcontext()
     )
-    for batch in eval_loader(shards, cfg.eval_batch_size, cfg.workers):
+    if loader is None:
+        loader = eval_loader(shards, cfg.eval_batch_size, cfg.workers)
+    for batch in loader:
         b = batch["source"]
         image = b["image"].to(device)
         if adapter is not None:
             image = adapter.prepare_target(image)
         with autocast:
             out = model(image)
-        sem, inst = panoptic_of(out, b["mask"].to(device), cfg, space)
+        sem, inst = panoptic_of(out, b["mask"].to(device), cfg, space, b["xyz"].to(device))
         sem, inst = sem.cpu().numpy(), inst.cpu().numpy()
         preds_s, preds_i, gts_s, gts_i = [], [], [], []
         for j in range(len(sem)):
@@ -410,8 +464,17 @@ def evaluate(
     return evaluator.compute()
 
 
-def panoptic_of(out: dict, mask: torch.Tensor, cfg: TrainConfig, space: LabelSpace):
-    """Semantic and instance ids (B, H, W) from the network's outputs, as the run sets them."""
+def panoptic_of(
+    out: dict,
+    mask: torch.Tensor,
+    cfg: TrainConfig,
+    space: LabelSpace,
+    xyz: torch.Tensor | None = None,
+):
+    """Semantic and instance ids (B, H, W) from the network's outputs, as the run sets them.
+
+    ``xyz`` (B, 3, H, W): the pixels' points in metres, needed with metric offsets.
+    """
     return panoptic_from_outputs(
         out["semantic_logits"],
         out["center"],
@@ -422,6 +485,7 @@ def panoptic_of(out: dict, mask: torch.Tensor, cfg: TrainConfig, space: LabelSpa
         cfg.top_k,
         mask=mask,
         ignore_index=space.ignore_index,
+        xyz=xyz,
     )
 
 
@@ -471,7 +535,7 @@ def load_for_evaluation(
             f"has {space.num_classes}"
         )
     stats = DataStats.from_dict(state["data_stats"])
-    model = PanopticNet(cfg.model, space.num_classes).to(device)
+    model = build_model(cfg, space.num_classes).to(device)
     restore_module(model, state["model"], "model", path)
     adapter = None
     if state["adapter"] is not None:
@@ -482,6 +546,8 @@ def load_for_evaluation(
         calibration = "pdc-lite" if cfg.calibrates else "none"
     if calibration not in ("none", "pdc-lite", "pdc"):
         raise ConfigError(f"calibration must be auto, none, pdc-lite or pdc, got {calibration!r}")
+    if role == "target" and getattr(adapter, "target_stats", None) is not None:
+        model = adapter.target_stats.applied_to(model).eval()
     if calibration != "none":
         cal = ShardSet(find_stores(cfg, shards_dir, role, "train"), stats, space)
         model = _calibrated(
@@ -516,7 +582,9 @@ def evaluate_checkpoint(
     """
     m = load_for_evaluation(path, shards_dir, calibration, role, dataset, workers)
     stores = find_stores(m.cfg, shards_dir, role, split)
-    shards = ShardSet(stores, m.stats, m.space, with_points=m.cfg.eval_on_points)
+    shards = ShardSet(
+        stores, m.stats, m.space, with_points=m.cfg.eval_on_points, offsets=m.cfg.offsets
+    )
     metrics = evaluate(m.model, shards, m.cfg, m.space, m.device, adapter=m.adapter)
     return {
         "checkpoint": str(path),
@@ -590,10 +658,10 @@ def _check_replicas(model: torch.nn.Module, world: int) -> None:
         raise AdaptLPSError(f"rank {torch.distributed.get_rank()}: weights differ from rank 0's")
 
 
-def _broadcast_flag(flag: bool, world: int) -> bool:
+def _broadcast_flag(flag: bool, world: int, device: torch.device) -> bool:
     if world <= 1:
         return flag
-    t = torch.tensor([int(flag)])
+    t = torch.tensor([int(flag)], device=device)  # NCCL only moves CUDA tensors
     torch.distributed.broadcast(t, 0)
     return bool(t.item())
 
@@ -611,6 +679,25 @@ def _param_groups(cfg: TrainConfig, model: torch.nn.Module, adapter) -> list[dic
     if imn_params:
         groups.append({"params": imn_params, "lr_scale": cfg.imn_lr_scale})
     return groups
+
+
+def _target_batch_norm(model: torch.nn.Module, adapter, cfg: TrainConfig):
+    # How a target batch passes the batch norms in training (TrainConfig.target_bn).
+    stats = getattr(adapter, "target_stats", None)
+    if stats is not None:
+        return stats.swapped_in(model)
+    return _running_stats_kept(model, cfg.target_bn == "batch")
+
+
+def _target_model(model, adapter, calibration_set, cfg: TrainConfig, device):
+    # The network as it meets target scans: target batch-norm statistics where the run kept
+    # them, then PDC-Lite where the run recalibrates.
+    stats = getattr(adapter, "target_stats", None)
+    if stats is not None:
+        model = stats.applied_to(model).eval()
+    if calibration_set is not None:
+        model = _calibrated(model, adapter, calibration_set, cfg, device)
+    return model
 
 
 @contextlib.contextmanager

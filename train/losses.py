@@ -42,6 +42,52 @@ def lovasz_softmax(
     return per_class[present].mean()
 
 
+def center_focal_loss(
+    logits: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor,
+    alpha: float = 2.0,
+    beta: float = 4.0,
+) -> torch.Tensor:
+    """CenterNet's penalty-reduced focal loss (Zhou et al., 2019) on Gaussian heatmap targets.
+
+    Positives are the peaks of the targets (their local maxima above 0.5); every other valid
+    pixel is a negative whose penalty shrinks by ``(1 - target) ** beta`` near a centre. The sum
+    is divided by the number of peaks, so a scan with few objects still gets a full-strength
+    signal, and the ``(1 - p) ** alpha`` factor keeps pushing peaks up until they are confident
+    (binary cross-entropy on Gaussian targets settles on low, flat peaks).
+
+    Args:
+        logits: (B, 1, H, W) centre logits; target: (B, 1, H, W) in [0, 1]; mask: (B, 1, H, W)
+            float, 1 on valid pixels.
+    """
+    logits = logits.float()
+    pooled = F.max_pool2d(target, 3, stride=1, padding=1)
+    positive = ((target == pooled) & (target > 0.5)).float() * mask
+    negative = (1.0 - positive) * mask
+    log_p = F.logsigmoid(logits)
+    log_not_p = F.logsigmoid(-logits)
+    p = log_p.exp()
+    pos = (1 - p) ** alpha * log_p * positive
+    neg = (1 - target) ** beta * p**alpha * log_not_p * negative
+    return -(pos.sum() + neg.sum()) / positive.sum().clamp_min(1.0)
+
+
+def center_loss(
+    kind: str, logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor
+) -> torch.Tensor:
+    """The centre heatmap loss of ``kind`` (``focal``, ``bce`` or ``mse``) on valid pixels."""
+    if kind == "focal":
+        return center_focal_loss(logits, target, mask)
+    if kind == "bce":
+        bce = F.binary_cross_entropy_with_logits(logits.float(), target, reduction="none")
+        return (bce * mask).sum() / mask.sum().clamp_min(1.0)
+    if kind == "mse":  # Panoptic-DeepLab: squared error x 200, averaged over pixels
+        err = (torch.sigmoid(logits.float()) - target) ** 2
+        return 200.0 * (err * mask).sum() / mask.sum().clamp_min(1.0)
+    raise ValueError(f"unknown centre loss {kind!r}")
+
+
 def panoptic_loss(
     out: dict,
     batch: dict,
@@ -52,12 +98,14 @@ def panoptic_loss(
     offset_weight: float = 0.1,
     semantic_only: bool = False,
     ignore_index: int = 0,
+    center_kind: str = "focal",
 ) -> tuple[torch.Tensor, dict]:
     """The task loss of one batch.
 
     semantic: weighted cross-entropy + ``lovasz_weight`` x Lovasz-softmax, on labelled pixels;
-    centre: binary cross-entropy of the heatmap against the Gaussian targets on valid pixels;
-    offset: L1 in pixels on the pixels of instances.
+    centre: ``center_loss(center_kind)`` of the heatmap against the Gaussian targets on valid
+    pixels; offset: L1 (summed over the offset's components, metres or pixels) on the pixels of
+    instances.
 
     Args:
         out: the model's outputs (``semantic_logits``, ``center_logits``, ``offset``).
@@ -79,10 +127,7 @@ def panoptic_loss(
     logs = {"ce": ce.detach(), "lovasz": lovasz.detach()}
     if not semantic_only:
         mask = batch["mask"].unsqueeze(1).float()
-        bce = F.binary_cross_entropy_with_logits(
-            out["center_logits"].float(), batch["center"], reduction="none"
-        )
-        center = (bce * mask).sum() / mask.sum().clamp_min(1.0)
+        center = center_loss(center_kind, out["center_logits"], batch["center"], mask)
         on_instance = (
             (things[semantic] & (batch["instance"] > 0) & batch["mask"]).unsqueeze(1).float()
         )

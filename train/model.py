@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from adaptlps.train.config import ModelConfig
+from adaptlps.train.config import ModelConfig, TrainConfig
 
 STRIDES = (2, 4, 8, 16, 32)
 FEATURE_STRIDES = (4, 8, 16, 32)
@@ -64,12 +64,15 @@ class PanopticNet(nn.Module):
         cfg: widths and depths.
         num_classes: classes including the ignore class 0 (17 for challenge16).
         in_channels: 5 (range, x, y, z, intensity).
+        offset_dims: 3 for metric offsets (x, y, z in metres), 2 for pixel offsets (row, col).
 
     The first module of ``modules()`` with batch norm is ``stem[1]`` (``first_bn``): it normalises
     the first convolution of the raw input, the layer PDC-Lite recalibrates on target data.
     """
 
-    def __init__(self, cfg: ModelConfig, num_classes: int = 17, in_channels: int = 5):
+    def __init__(
+        self, cfg: ModelConfig, num_classes: int = 17, in_channels: int = 5, offset_dims: int = 3
+    ):
         super().__init__()
         self.cfg = cfg
         self.num_classes = num_classes
@@ -94,7 +97,20 @@ class PanopticNet(nn.Module):
         self.refine = nn.ModuleList(_conv_bn(n, n) for n in dec[:-1])
         self.narrow = _conv_bn(D, Dh, kernel=1)  # stride 4 -> 2: D to Dh channels
         self.semantic_head = nn.Conv2d(Dh, num_classes, 1)
-        self.instance_head = nn.Sequential(_conv_bn(Dh, Dh), nn.Conv2d(Dh, 3, 1))
+        # The instance branch's own strides 2 and 1 (Panoptic-DeepLab's dual decoder, cut to the
+        # two full-resolution levels): shared features there are pulled towards the semantic
+        # boundaries, and the offsets, which need each pixel's place within its object, learn
+        # slowly from them.
+        self.instance_decoder = None
+        if cfg.instance_decoder:
+            self.instance_decoder = nn.ModuleDict(
+                {
+                    "narrow": _conv_bn(D, Dh, kernel=1),
+                    "laterals": nn.ModuleList(_conv_bn(c, Dh, kernel=1) for c in chans[:2]),
+                    "refine": nn.ModuleList(_conv_bn(Dh, Dh) for _ in range(2)),
+                }
+            )
+        self.instance_head = nn.Sequential(_conv_bn(Dh, Dh), nn.Conv2d(Dh, 1 + offset_dims, 1))
         # Start the centre heatmap near 0 (sigmoid(-4) ~ 0.02), as most pixels are no centre.
         with torch.no_grad():
             self.instance_head[1].bias.zero_()
@@ -124,7 +140,8 @@ class PanopticNet(nn.Module):
             ``semantic_logits``: (B, num_classes, H, W);
             ``center``: (B, 1, H, W) centre heatmap in [0, 1] (sigmoid applied);
             ``center_logits``: (B, 1, H, W) the same before the sigmoid (for the loss);
-            ``offset``: (B, 2, H, W) offsets to the instance centre in pixels (row, col).
+            ``offset``: (B, offset_dims, H, W) offsets to the instance centre: (x, y, z) in
+            metres, or (row, col) in pixels.
         """
         skips = [self.stem(image)]
         for stage in self.stages:
@@ -141,15 +158,30 @@ class PanopticNet(nn.Module):
             stride = 2**k
             if stride in FEATURE_STRIDES:
                 features[stride] = x
-        instance = self.instance_head(x)
+        y = x
+        if self.instance_decoder is not None:
+            dec = self.instance_decoder
+            y = dec["narrow"](features[4])
+            for k in (1, 0):
+                lateral = dec["laterals"][k](skips[k])
+                y = F.interpolate(y, size=lateral.shape[-2:], mode="bilinear", align_corners=False)
+                y = dec["refine"][k](y + lateral)
+        instance = self.instance_head(y)
         return {
             "features": {s: features[s] for s in FEATURE_STRIDES},
             "pre_logits": x,
             "semantic_logits": self.semantic_head(x),
-            "center": torch.sigmoid(instance[:, :1]),
+            # The sigmoid in float32: under bf16 autocast a flat heatmap rounds into plateaus
+            # whose equal maxima all survive non-maximum suppression and split instances.
+            "center": torch.sigmoid(instance[:, :1].float()),
             "center_logits": instance[:, :1],
             "offset": instance[:, 1:],
         }
+
+
+def build_model(cfg: TrainConfig, num_classes: int) -> PanopticNet:
+    """The network of a run: its model preset and the offset kind of its instance targets."""
+    return PanopticNet(cfg.model, num_classes, offset_dims=3 if cfg.offsets == "metric" else 2)
 
 
 def count_parameters(model: nn.Module) -> int:

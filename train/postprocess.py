@@ -21,22 +21,26 @@ def panoptic_from_outputs(
     mask: torch.Tensor | None = None,
     ignore_index: int = 0,
     majority_vote: bool = True,
+    xyz: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Panoptic segmentation of a batch (Panoptic-DeepLab style grouping).
 
     1. semantic = argmax of the logits over every class but ``ignore_index``;
     2. centres = local maxima of the heatmap (``nms_kernel`` max-pool) above ``threshold``, the
        ``top_k`` highest per image;
-    3. each thing pixel joins the centre nearest to where its offset points (pixel units; the
-       column seam at 0/W is not wrapped);
+    3. each thing pixel joins the centre nearest to where its offset points: with metric
+       offsets (3 channels), its point plus its offset against each centre pixel's point plus
+       that pixel's offset, in metres; with pixel offsets (2 channels), its (row, col) plus its
+       offset against the centre pixels (the column seam at 0/W is not wrapped);
     4. with ``majority_vote``, every pixel of an instance takes the instance's majority class.
 
     Args:
         semantic_logits: (B, C, H, W).
         center: (B, 1, H, W) heatmap in [0, 1].
-        offset: (B, 2, H, W) offsets in pixels (row, col).
+        offset: (B, 3, H, W) offsets in metres (x, y, z), or (B, 2, H, W) in pixels (row, col).
         things: thing class ids.
         mask: (B, H, W) bool valid pixels, or None (labels outside it are 0).
+        xyz: (B, 3, H, W) the pixels' points in metres; required with metric offsets.
 
     Returns:
         semantic (B, H, W) int64 and instance (B, H, W) int64: instance ids 1..top_k on thing
@@ -53,27 +57,39 @@ def panoptic_from_outputs(
     if mask is not None:
         thing &= mask
 
-    # Centres: non-maximum suppression by max-pooling, then the top_k peaks per image.
+    metric = offset.shape[1] == 3
+    if metric and xyz is None:
+        raise ValueError("metric (3-channel) offsets need the pixels' points (xyz)")
+
+    # Centres: non-maximum suppression by max-pooling, then the top_k peaks per image. A metric
+    # centre is located by its peak pixel's point and offset, so it must lie on a thing pixel.
     heat = center[:, 0].float()
     pooled = F.max_pool2d(heat[:, None], nms_kernel, stride=1, padding=nms_kernel // 2)[:, 0]
     peaks = (heat == pooled) & (heat > threshold)
+    if metric:
+        peaks &= thing
     scores = torch.where(peaks, heat, torch.full_like(heat, -1.0)).reshape(B, -1)
     values, index = scores.topk(min(top_k, H * W), dim=1)  # (B, top_k), best first
     k = int((values > threshold).sum(1).max())  # keep only as many slots as any image needs
     values, index = values[:, :k], index[:, :k]
     valid = values > threshold
-    c_row = (index // W).float()
-    c_col = (index % W).float()
 
     # Grouping: each thing pixel votes for its position plus its offset and joins the nearest
     # valid centre of its image; distances only for thing pixels x kept centres.
     instance = torch.zeros(B, H * W, dtype=torch.long, device=device)
     b, p = thing.reshape(B, -1).nonzero(as_tuple=True)
     if k > 0 and len(p):
-        flat_offset = offset.float().reshape(B, 2, -1)
-        v_row = (p // W).float() + flat_offset[b, 0, p]
-        v_col = (p % W).float() + flat_offset[b, 1, p]
-        dist = (v_row[:, None] - c_row[b]) ** 2 + (v_col[:, None] - c_col[b]) ** 2  # (N, k)
+        flat_offset = offset.float().reshape(B, offset.shape[1], -1)
+        if metric:
+            target = xyz.float().reshape(B, 3, -1) + flat_offset  # (B, 3, HW): where each points
+            vote = target[b, :, p]  # (N, 3)
+            centre = target.gather(2, index[:, None, :].expand(B, 3, k)).transpose(1, 2)
+            dist = ((vote[:, None, :] - centre[b]) ** 2).sum(-1)  # (N, k)
+        else:
+            c_row, c_col = (index // W).float(), (index % W).float()
+            v_row = (p // W).float() + flat_offset[b, 0, p]
+            v_col = (p % W).float() + flat_offset[b, 1, p]
+            dist = (v_row[:, None] - c_row[b]) ** 2 + (v_col[:, None] - c_col[b]) ** 2
         dist = dist.masked_fill(~valid[b], torch.inf)
         found = valid[b].any(1)
         instance[b[found], p[found]] = dist[found].argmin(1) + 1

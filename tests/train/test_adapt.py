@@ -41,7 +41,8 @@ def batch(seed, B=2, H=16, W=128, intensity_scale=1.0):
     semantic[:, 6:9, 70:80], instance[:, 6:9, 70:80] = CAR, 2
     semantic = torch.where(mask, semantic, 0)
     instance = torch.where(mask, instance, 0)
-    return {"image": image, "mask": mask, "semantic": semantic, "instance": instance}
+    xyz = image[:, 1:4].clone()
+    return {"image": image, "xyz": xyz, "mask": mask, "semantic": semantic, "instance": instance}
 
 
 def setup(method, **changes):
@@ -120,7 +121,7 @@ def test_target_labels_are_never_read():
     _, model, adapter = setup("adaptlps")
     tgt = batch(1)
     garbage = dict(tgt, semantic=torch.full_like(tgt["semantic"], 99), instance=-tgt["instance"])
-    bare = {"image": tgt["image"], "mask": tgt["mask"]}
+    bare = {"image": tgt["image"], "mask": tgt["mask"], "xyz": tgt["xyz"]}
     values = []
     for t in (tgt, garbage, bare):
         torch.manual_seed(5)

@@ -120,3 +120,26 @@ def test_panoptic_net_first_bn():
     after_all = model.state_dict()
     means = [k for k in before if k.endswith("running_mean")]
     assert all(not torch.equal(before[k], after_all[k]) for k in means)
+
+
+def test_domain_statistics_keep_target_batches_off_the_source_statistics():
+    from adaptlps.train.calibration import DomainStatistics
+
+    torch.manual_seed(0)
+    model = PanopticNet(ModelConfig(width=8, decoder_width=8, head_width=8), num_classes=17)
+    model.train()
+    stats = DomainStatistics(model)
+    first = model.first_bn
+    source_mean = first.running_mean.clone()
+    assert torch.equal(stats.mean_0, source_mean)  # starts from the model's statistics
+    target = torch.randn(2, 5, 16, 64) * 3 + 2  # a shifted, wider target domain
+    with stats.swapped_in(model):
+        model(target)
+    assert torch.equal(first.running_mean, source_mean)  # the source statistics are untouched
+    assert not torch.equal(stats.mean_0, source_mean)  # the target ones moved
+    # evaluation on the target: a copy that normalises with the target statistics
+    evaluated = stats.applied_to(model)
+    assert torch.equal(evaluated.first_bn.running_mean, stats.mean_0)
+    assert torch.equal(model.first_bn.running_mean, source_mean)
+    stats.reset_from(model)
+    assert torch.equal(stats.mean_0, source_mean)

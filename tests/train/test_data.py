@@ -5,6 +5,7 @@ from adaptlps.shared.errors import ConfigError, DataError
 from adaptlps.shared.labels import CHALLENGE16
 from adaptlps.train.config import TrainConfig
 from adaptlps.train.data import (
+    DataStats,
     PairedDataset,
     RunSampler,
     ShardSet,
@@ -173,7 +174,7 @@ def test_paired_items_and_collate(shards_dir):
     src = batch["source"]
     assert src["image"].shape == (2, 5, 32, 64) and src["center"].shape == (2, 1, 32, 64)
     assert (
-        src["offset"].shape == (2, 2, 32, 64) and src["semantic"].dtype.is_floating_point is False
+        src["offset"].shape == (2, 3, 32, 64) and src["semantic"].dtype.is_floating_point is False
     )
     again = collate([ds[(0, 1, 5, 0)], ds[(2, 3, 5, 1)]])
     assert (again["target"]["image"] == batch["target"]["image"]).all()  # keys fix the augmentation
@@ -192,3 +193,42 @@ def test_per_point_arrays_for_evaluation(shards_dir):
     )
     # a store without per-point arrays falls back to pixels
     assert not ShardSet(stores.source_val, stats, stores.space, with_points=True).with_points
+
+
+def test_metric_instance_targets_point_to_the_mean_point():
+    sem = np.zeros((6, 8), np.int64)
+    inst = np.zeros((6, 8), np.int64)
+    sem[1:4, 2:5], inst[1:4, 2:5] = CAR, 7
+    mask = np.ones((6, 8), bool)
+    rng = np.random.default_rng(0)
+    xyz = rng.normal(size=(3, 6, 8)).astype(np.float32)
+    xyz[:, 1:4, 2:5] += np.array([10.0, -3.0, 0.5], np.float32)[:, None, None]
+    center, offset = instance_targets(sem, inst, mask, CHALLENGE16.thing_mask(), 1.0, xyz)
+    assert offset.shape == (3, 6, 8)
+    car = sem == CAR
+    mean = xyz[:, car].mean(1)
+    # every car pixel's point plus its offset is the car's mean point; elsewhere 0
+    np.testing.assert_allclose((xyz + offset)[:, car], mean[:, None].repeat(9, 1), atol=1e-5)
+    assert (offset[:, ~car] == 0).all()
+    # the peak is the car pixel whose point lies nearest the mean point
+    nearest = np.argmin(((xyz[:, car] - mean[:, None]) ** 2).sum(0))
+    rows, cols = np.nonzero(car)
+    assert center[0, rows[nearest], cols[nearest]] == pytest.approx(1.0)
+    assert center.argmax() == rows[nearest] * 8 + cols[nearest]
+
+
+def test_a_damaged_chunk_is_one_line_naming_the_store(tmp_path, write_store):
+    path = write_store(tmp_path / "virtual_train.zarr", "virtual", "train", 3, seed=1)
+    chunks = sorted(
+        p for p in (path / "range_image").rglob("*") if p.is_file() and p.name != "zarr.json"
+    )
+    assert chunks
+    for chunk in chunks:
+        data = bytearray(chunk.read_bytes())
+        data[len(data) // 2 :] = b"\x00garbage" * (len(data) // 16 + 1)
+        chunk.write_bytes(bytes(data[: len(chunk.read_bytes())]))
+    stores = select_stores(TrainConfig(), tmp_path)
+    stats = DataStats(np.zeros(5, np.float32), np.ones(5, np.float32), np.ones(17, np.float32))
+    with pytest.raises(DataError, match="range_image, scan 0: damaged chunk") as err:
+        ShardSet(stores.train, stats, stores.space).load(0)
+    assert "virtual_train.zarr" in str(err.value) and "\n" not in str(err.value)

@@ -95,6 +95,7 @@ def test_a_model_overfits_one_batch(shards_dir):
                 out["offset"],
                 CHALLENGE16.things,
                 mask=batch["mask"],
+                xyz=batch["xyz"],
             )
             ev = PanopticEvaluator(CHALLENGE16.num_classes, 0, CHALLENGE16.things, 15)
             ev.add(
@@ -104,11 +105,12 @@ def test_a_model_overfits_one_batch(shards_dir):
                 gt_inst,
             )
             result = ev.compute()["present"]
-            pq = result["PQ"]
-            if pq > 0.9 and result["PQ_th"] > 0.9:
+            pq, pq_th = result["PQ"], result["PQ_th"]
+            if pq > 0.9 and pq_th > 0.9:
                 break
-    assert pq > 0.9, f"PQ {pq:.3f} after {step} steps"
-    print(f"overfit: PQ {pq:.3f} after {step} steps")
+    # Things too: every car and pedestrian of the batch segmented (the instance branch learns).
+    assert pq > 0.9 and pq_th > 0.9, f"PQ {pq:.3f}, PQ_th {pq_th:.3f} after {step} steps"
+    print(f"overfit: PQ {pq:.3f}, PQ_th {pq_th:.3f} after {step} steps")
 
 
 def test_two_seeded_runs_give_identical_weights(full_run, shards_dir, tmp_path):
@@ -183,8 +185,15 @@ def test_bad_checkpoint_files(tmp_path):
     with pytest.raises(DataError, match="no checkpoint"):
         load_checkpoint(tmp_path / "none.pt")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(DataError, match="not a readable checkpoint"):
+    with pytest.raises(DataError, match="not a readable checkpoint: not a torch file"):
         load_checkpoint(tmp_path / "junk.pt")
+    torch.save(
+        {"format": "adaptlps.checkpoint/1", "model": {"w": torch.zeros(1000)}}, tmp_path / "a.pt"
+    )
+    (tmp_path / "cut.pt").write_bytes((tmp_path / "a.pt").read_bytes()[:600])
+    with pytest.raises(DataError, match="truncated or damaged") as err:
+        load_checkpoint(tmp_path / "cut.pt")
+    assert "\n" not in str(err.value)  # one line, not torch's page of advice
     torch.save({"weights": torch.zeros(1)}, tmp_path / "other.pt")
     with pytest.raises(DataError, match="not an adaptlps checkpoint"):
         load_checkpoint(tmp_path / "other.pt")
@@ -211,6 +220,11 @@ def test_lr_schedules():
     assert lr_at(adam, 25, 100, 10) == pytest.approx(1e-4 * 0.99**2)
     warm = TrainConfig(warmup_steps=4)
     assert lr_at(warm, 0, 100, 10) == pytest.approx(0.07 / 4)
+    cos = TrainConfig(optimizer="adamw", lr_schedule="cosine", warmup_steps=10, lr_final=0.1)
+    lrs = [lr_at(cos, s, 110, 10) for s in range(110)]
+    assert lrs[0] == pytest.approx(2e-3 / 10) and lrs[10] == pytest.approx(2e-3)
+    assert lrs[60] == pytest.approx(2e-3 * 0.55) and lrs[-1] == pytest.approx(2e-4, rel=1e-2)
+    assert all(a >= b for a, b in zip(lrs[10:], lrs[11:], strict=False))  # falls after warm-up
 
 
 def test_oracle_and_raw_source_runs(shards_dir, tmp_path):
@@ -327,3 +341,35 @@ def test_imn_gets_its_own_learning_rate():
         == len(list(model.parameters())) + len(list(adapter.parameters()))
     )
     assert len(_param_groups(TrainConfig(model=TINY), model, None)) == 1
+
+
+def test_the_offset_head_beats_the_zero_predictor_on_unseen_scans(shards_dir):
+    # Metric offsets are regressable: after a short training the offsets of held-out scans are
+    # at least twice as close to their instance centres as predicting zero (the old pixel
+    # offsets at 0.1 weight were no better than zero).
+    torch.manual_seed(0)
+    cfg = TrainConfig()
+    stores = select_stores(cfg, shards_dir)
+    stats = compute_stats(stores.train, stores.space)
+    train_set = ShardSet(stores.train, stats, stores.space, crop_width=128)
+    val_set = ShardSet(stores.source_val, stats, stores.space)
+    model = PanopticNet(TINY, CHALLENGE16.num_classes)
+    opt = torch.optim.AdamW(model.parameters(), 5e-3)
+    weights = torch.as_tensor(stats.class_weights)
+    things = torch.as_tensor(CHALLENGE16.thing_mask())
+    rng = np.random.default_rng(0)
+    for _ in range(150):
+        picks = rng.choice(len(train_set), 4)
+        batch = collate([{"source": train_set.load(int(i), rng)} for i in picks])["source"]
+        loss, _ = panoptic_loss(model(batch["image"]), batch, weights, things)
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+    model.eval()
+    val = collate([{"source": val_set.load(i)} for i in range(len(val_set))])["source"]
+    with torch.no_grad():
+        offset = model(val["image"])["offset"]
+    on = (things[val["semantic"]] & (val["instance"] > 0) & val["mask"]).unsqueeze(1)
+    err = ((offset - val["offset"]).abs().sum(1, keepdim=True)[on]).mean()
+    zero = (val["offset"].abs().sum(1, keepdim=True)[on]).mean()
+    assert err < 0.5 * zero, f"offset error {err:.3f} m against {zero:.3f} m for zero"

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from adaptlps.train.losses import lovasz_softmax, panoptic_loss
+from adaptlps.train.losses import center_focal_loss, center_loss, lovasz_softmax, panoptic_loss
 
 
 def _lovasz_reference(probs, labels, ignore=0):
@@ -92,3 +92,45 @@ def test_all_ignored_batch_gives_a_finite_loss():
     }
     loss, _ = panoptic_loss(out, batch, torch.ones(6), torch.zeros(6, dtype=torch.bool))
     assert torch.isfinite(loss) and loss.item() == 0.0
+
+
+def _heat_target(H=8, W=16):
+    rows = torch.arange(H)[:, None].float()
+    cols = torch.arange(W)[None].float()
+    return torch.exp(-((rows - 3) ** 2 + (cols - 5) ** 2) / 8)[None, None]
+
+
+def test_focal_centre_loss_rewards_a_confident_peak_over_a_flat_map():
+    target = _heat_target()
+    mask = torch.ones_like(target)
+    logit = lambda p: torch.logit(torch.as_tensor(p))  # noqa: E731
+    flat = torch.full_like(target, float(logit(0.115)))  # the old heatmap's level at centres
+    peaked = torch.where(target == 1, logit(0.95), logit(0.01)).expand_as(target).clone()
+    assert center_loss("focal", peaked, target, mask) < 0.2 * center_loss(
+        "focal", flat, target, mask
+    )
+    # the gradient at the peak pushes it up even at 0.5 (no plateau below confident peaks)
+    half = torch.where(target == 1, 0.0, float(logit(0.01))).expand_as(target).clone()
+    half.requires_grad_(True)
+    center_loss("focal", half, target, mask).backward()
+    assert half.grad[target == 1].item() < 0
+    # bce and mse fit the Gaussian itself: they prefer the flat map to the sharp peak, and are
+    # lowest at the target
+    exact = torch.logit(target.clamp(1e-4, 1 - 1e-4))
+    for kind in ("bce", "mse"):
+        assert center_loss(kind, peaked, target, mask) > center_loss(kind, flat, target, mask)
+        assert center_loss(kind, exact, target, mask) < center_loss(kind, flat, target, mask)
+    with pytest.raises(ValueError, match="centre loss"):
+        center_loss("nope", flat, target, mask)
+
+
+def test_focal_centre_loss_ignores_invalid_pixels():
+    target = _heat_target()
+    logits = torch.randn_like(target)
+    mask = torch.ones_like(target)
+    mask[..., 10:] = 0
+    changed = logits.clone()
+    changed[..., 10:] = 50.0  # confident false centres outside the mask
+    assert center_focal_loss(logits, target, mask) == pytest.approx(
+        center_focal_loss(changed, target, mask).item()
+    )

@@ -20,7 +20,7 @@ def test_output_shapes_and_strides(tiny, H, W, rows):
         assert feature.shape == (2, 8, h, W // stride), stride  # width / stride, rows capped at /4
     assert out["pre_logits"].shape == (2, 8, H, W)
     assert out["semantic_logits"].shape == (2, 17, H, W)
-    assert out["offset"].shape == (2, 2, H, W)
+    assert out["offset"].shape == (2, 3, H, W)  # metric offsets (x, y, z)
     assert (
         out["center"].shape == (2, 1, H, W)
         and 0 <= out["center"].min()

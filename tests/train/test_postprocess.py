@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from adaptlps.train.postprocess import panoptic_from_outputs, to_points
@@ -86,3 +87,39 @@ def test_to_points_shares_pixels_and_drops_nothing_silently():
     col = np.array([0, 0, 1, 0, -1])
     s, i = to_points(sem, inst, row, col)
     assert s.tolist() == [1, 1, 4, 3, 0] and i.tolist() == [5, 5, 6, 0, 0]
+
+
+def test_metric_offsets_group_by_points_not_pixels():
+    # Two cars side by side in the image, one 5 m and one 30 m away: metric votes separate them
+    # even where a pixel's vote would land between the two centres in the image.
+    H, W = 4, 12
+    logits = torch.zeros(1, 3, H, W)
+    logits[0, CAR] = 5.0
+    heat = torch.zeros(1, 1, H, W)
+    heat[0, 0, 1, 2], heat[0, 0, 2, 8] = 0.9, 0.8
+    xyz = torch.zeros(1, 3, H, W)
+    xyz[0, 0, :, :6], xyz[0, 0, :, 6:] = 5.0, 30.0
+    xyz[0, 1] = torch.linspace(-1, 1, W)
+    offset = torch.zeros(1, 3, H, W)
+    offset[0, 1] = -xyz[0, 1] + torch.where(torch.arange(W) < 6, -0.5, 0.5)  # to each car's y
+    s, i = panoptic_from_outputs(logits, heat, offset, (CAR,), nms_kernel=3, xyz=xyz)
+    left, right = i[0, :, :6], i[0, :, 6:]
+    assert left.unique().numel() == 1 and right.unique().numel() == 1
+    assert left[0, 0] != right[0, 0] and (i > 0).all()
+    with pytest.raises(ValueError, match="xyz"):
+        panoptic_from_outputs(logits, heat, offset, (CAR,))
+
+
+def test_metric_centres_lie_on_thing_pixels():
+    H, W = 4, 8
+    logits = torch.zeros(1, 3, H, W)
+    logits[0, ROAD] = 5.0
+    logits[0, CAR, :, :4] = 10.0
+    heat = torch.zeros(1, 1, H, W)
+    heat[0, 0, 1, 6] = 0.9  # a peak on road: no centre for metric offsets
+    xyz = torch.randn(1, 3, H, W)
+    _, i = panoptic_from_outputs(logits, heat, torch.zeros(1, 3, H, W), (CAR,), xyz=xyz)
+    assert (i == 0).all()
+    heat[0, 0, 1, 1] = 0.5
+    _, i = panoptic_from_outputs(logits, heat, torch.zeros(1, 3, H, W), (CAR,), xyz=xyz)
+    assert (i[0, :, :4] == 1).all() and (i[0, :, 4:] == 0).all()

@@ -1,0 +1,39 @@
+import torch
+
+from adaptlps.train.diagnostics import format_report, learning_report, loss_curves, weight_change
+
+
+def test_weight_change_is_relative_and_skips_statistics():
+    before = {"w": torch.ones(4), "bn.running_mean": torch.zeros(2)}
+    after = {"w": torch.tensor([1.0, 1.0, 1.0, 3.0]), "bn.running_mean": torch.ones(2) * 100}
+    change = weight_change(before, after)
+    assert abs(change["relative"] - 1.0) < 1e-6 and change["largest"] == 2.0
+    assert weight_change(before, before)["relative"] == 0.0
+
+
+def _history(**terms):
+    n = len(next(iter(terms.values())))
+    return [{"train": {k: v[e] for k, v in terms.items()}} for e in range(n)]
+
+
+def test_flat_adaptation_losses_are_reported_as_not_learned():
+    w = {"w": torch.ones(3)}
+    moved = {"w": torch.ones(3) * 1.5}
+    flat = learning_report(
+        "adaptlps", _history(ce=[2.0, 1.0], ot=[4.22, 4.31], imn=[1.0, 0.3]), w, moved
+    )
+    assert flat["losses"]["ce"]["flat"] is False and flat["losses"]["ot"]["flat"] is True
+    assert flat["adaptation"]["flat_terms"] == ["ot"] and flat["adaptation"]["learned"] is False
+    assert "DID NOT LEARN" in format_report(flat)
+    ok = learning_report("adaptlps", _history(ot=[4.0, 2.0], imn=[1.0, 0.3]), w, moved)
+    assert ok["adaptation"]["learned"] is True and "learned" in format_report(ok)
+
+
+def test_a_domain_classifier_at_chance_has_not_learned():
+    w = {"w": torch.ones(3)}
+    chance = learning_report("udabp", _history(udabp=[0.69, 0.60], domain_acc=[0.5, 0.52]), w, w)
+    assert chance["adaptation"]["domain_acc"]["above_chance"] is False
+    assert chance["adaptation"]["learned"] is False
+    above = learning_report("udabp", _history(udabp=[0.69, 0.60], domain_acc=[0.5, 0.8]), w, w)
+    assert above["adaptation"]["learned"] is True
+    assert loss_curves([]) == {} and "adaptation" not in learning_report("oracle", [], w, w)

@@ -1,0 +1,143 @@
+"""Did a run learn? Weight movement, loss curves and the adaptation signals, from a run's record.
+
+A learned component counts only when its run shows it learned. ``learning_report`` reads what
+``train`` already keeps (the per-epoch means of every logged loss in ``history``, and the
+weights at the start and the end) and says, per part:
+
+- ``weights``: the relative change ``||w1 - w0|| / ||w0||`` of the network and its largest
+  single change (an optimiser whose steps are capped at lr x steps shows here);
+- ``losses``: each logged term's first and last epoch mean and its relative change; a term is
+  *flat* when it moved by less than ``flat_tolerance`` of its first value;
+- ``adaptation``: the adaptation terms of the method (OT, IMN, GCA, the domain loss) with
+  their own verdict, the OT plan's mass, and UDABP's domain-classifier accuracy (``above
+  chance`` when its best epoch mean exceeds 0.5 by ``chance_margin``).
+
+Nothing here reads labels of any split; it only summarises the training record.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import torch
+
+# Adaptation terms per method, as adapt.py logs them.
+ADAPTATION_TERMS = {
+    "adaptlps": ("ot", "imn"),
+    "gca": ("gca",),
+    "udabp": ("udabp",),
+}
+NOT_LOSSES = (
+    "ot_mass",
+    "ot_iters",
+    "ot_float64_retry",
+    "domain_acc",
+    "grl_lambda",
+    "task",
+    "adapt",
+)
+
+
+def weight_change(before: Mapping[str, torch.Tensor], after: Mapping[str, torch.Tensor]) -> dict:
+    """Relative L2 change and largest absolute change over the floating-point parameters.
+
+    Args:
+        before, after: state dicts (or ``named_parameters`` dicts) of the same network.
+    """
+    num = den = 0.0
+    largest = 0.0
+    for name, w0 in before.items():
+        if name not in after or not torch.is_floating_point(w0):
+            continue
+        if name.endswith(("running_mean", "running_var")):
+            continue  # statistics, not learned weights
+        d = (after[name].detach().float().cpu() - w0.detach().float().cpu()).reshape(-1)
+        num += float(d.pow(2).sum())
+        den += float(w0.detach().float().pow(2).sum())
+        if d.numel():
+            largest = max(largest, float(d.abs().max()))
+    return {"relative": math.sqrt(num / den) if den > 0 else 0.0, "largest": largest}
+
+
+def loss_curves(history: Sequence[Mapping], flat_tolerance: float = 0.05) -> dict:
+    """First and last epoch mean of every logged training term, and whether it moved."""
+    epochs = [h.get("train", {}) for h in history if h.get("train")]
+    if not epochs:
+        return {}
+    names = [k for k in epochs[0] if k not in NOT_LOSSES and not k.startswith("ot_n")]
+    out = {}
+    for name in names:
+        values = [float(e[name]) for e in epochs if name in e and e[name] is not None]
+        if not values:
+            continue
+        first, last = values[0], values[-1]
+        change = (last - first) / abs(first) if first else 0.0
+        out[name] = {
+            "first": first,
+            "last": last,
+            "change": change,
+            "flat": abs(change) < flat_tolerance or len(values) < 2,
+        }
+    return out
+
+
+def learning_report(
+    method: str,
+    history: Sequence[Mapping],
+    before: Mapping[str, torch.Tensor],
+    after: Mapping[str, torch.Tensor],
+    flat_tolerance: float = 0.05,
+    chance_margin: float = 0.05,
+) -> dict:
+    """The learned-ness summary of one run (see the module docstring)."""
+    curves = loss_curves(history, flat_tolerance)
+    report: dict = {"weights": weight_change(before, after), "losses": curves}
+    terms = ADAPTATION_TERMS.get(method, ())
+    adaptation = {t: curves[t] for t in terms if t in curves}
+    epochs = [h.get("train", {}) for h in history if h.get("train")]
+    if any("ot_mass" in e for e in epochs):
+        masses = [float(e["ot_mass"]) for e in epochs if "ot_mass" in e]
+        adaptation["ot_mass"] = {"first": masses[0], "last": masses[-1]}
+    if any("domain_acc" in e for e in epochs):
+        acc = [float(e["domain_acc"]) for e in epochs if "domain_acc" in e]
+        adaptation["domain_acc"] = {
+            "first": acc[0],
+            "best": max(acc),
+            "last": acc[-1],
+            "above_chance": max(acc) > 0.5 + chance_margin,
+        }
+    if terms:
+        flat = [t for t in terms if t in curves and curves[t]["flat"]]
+        adaptation["flat_terms"] = flat
+        adaptation["learned"] = not flat and (
+            "domain_acc" not in adaptation or adaptation["domain_acc"]["above_chance"]
+        )
+        report["adaptation"] = adaptation
+    return report
+
+
+def format_report(report: Mapping) -> str:
+    """A few lines for the console and the demo."""
+    w = report["weights"]
+    lines = [f"weights moved {100 * w['relative']:.1f}% (largest change {w['largest']:.4f})"]
+    for name, c in report.get("losses", {}).items():
+        tag = "  FLAT" if c["flat"] else ""
+        lines.append(
+            f"  {name:>8}: {c['first']:.4f} -> {c['last']:.4f} ({100 * c['change']:+.0f}%){tag}"
+        )
+    a = report.get("adaptation")
+    if a is not None:
+        if "ot_mass" in a:
+            lines.append(
+                f"  OT plan mass {a['ot_mass']['first']:.3f} -> {a['ot_mass']['last']:.3f}"
+            )
+        if "domain_acc" in a:
+            d = a["domain_acc"]
+            lines.append(
+                f"  domain classifier accuracy {d['first']:.2f} -> best {d['best']:.2f} -> "
+                f"{d['last']:.2f} ({'above' if d['above_chance'] else 'AT'} chance)"
+            )
+        verdict = "learned" if a["learned"] else f"DID NOT LEARN (flat: {a['flat_terms']})"
+        lines.append(f"  adaptation: {verdict}")
+    return "\n".join(lines)
