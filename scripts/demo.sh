@@ -3,15 +3,18 @@
 #   synthetic demo worlds -> virtual scans and shards (kitti -> nuscenes) ->
 #   adaptlps-train --method source-only, then --method adaptlps fine-tuned from it ->
 #   adaptlps-eval of both on the target validation scans -> the PQ table side by side.
-# Fine-tuning uses Adam at 1e-4 (the paper's BonnetalPS setting): SGD at 0.07 on top of the
-# trained model diverged (non-finite OT costs) within 40 steps.
+# Both runs use AdamW with a cosine schedule: 2e-3 from scratch, 5e-4 for fine-tuning, at which
+# 160 steps move the weights (Adam at 1e-4 for 80-120 steps capped each weight's change at
+# 0.01, so only IMN's closed-form fit acted). The adapting run keeps target batch-norm
+# statistics (target_bn=domain). Each run prints what it learned (weight movement, every loss
+# term's first and last epoch, the OT plan's mass).
 # Knobs (environment): DEMO_STEPS (source-only steps), DEMO_ADAPT_STEPS, DEMO_RUNS (output dir).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
 RUNS=${DEMO_RUNS:-runs/demo}
-STEPS=${DEMO_STEPS:-240}
-ADAPT_STEPS=${DEMO_ADAPT_STEPS:-120}
+STEPS=${DEMO_STEPS:-400}
+ADAPT_STEPS=${DEMO_ADAPT_STEPS:-160}
 EPOCH=${DEMO_EPOCH_STEPS:-40}
 start=$(date +%s)
 stamp() { echo "== [$(( $(date +%s) - start )) s] $*"; }
@@ -25,7 +28,8 @@ stamp "2/5 virtual scans and shards: kitti (hdl64) rendered as nuscenes (hdl32)"
 # Fresh runs every time (the shards above are cached; training is not).
 rm -rf "$RUNS"
 common=(--set "steps_per_epoch=$EPOCH" --set progress=false --set workers=1
-        --set source_dataset=kitti --set target_dataset=nuscenes)
+        --set source_dataset=kitti --set target_dataset=nuscenes
+        --set optimizer=adamw --set lr_schedule=cosine --set warmup_steps=20)
 
 stamp "3/5 adaptlps-train --method source-only ($STEPS steps on the virtual scans)"
 "$BIN/adaptlps-train" shards --method source-only "${common[@]}" \
@@ -34,7 +38,7 @@ stamp "3/5 adaptlps-train --method source-only ($STEPS steps on the virtual scan
 stamp "4/5 adaptlps-train --method adaptlps (fine-tuned from source-only, $ADAPT_STEPS steps)"
 "$BIN/adaptlps-train" shards --method adaptlps "${common[@]}" \
   --set "epochs=$(( ADAPT_STEPS / EPOCH ))" --set "out_dir=$RUNS/adaptlps" \
-  --set "init_from=$RUNS/source-only/best.pt" --set optimizer=adam
+  --set "init_from=$RUNS/source-only/best.pt" --set lr=5e-4 --set target_bn=domain
 
 stamp "5/5 adaptlps-eval on the target validation scans"
 for m in source-only adaptlps; do

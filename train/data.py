@@ -329,6 +329,38 @@ def compute_stats(
 # --- samples ------------------------------------------------------------------------------------
 
 
+def to_local(vectors, points):
+    """Sensor-frame (x, y, z) vectors at ``points`` -> each point's (radial, tangential, up).
+
+    Radial is the horizontal direction of the point's ray, tangential the horizontal normal to it
+    (towards increasing azimuth), up is z. Works on numpy arrays and torch tensors of shape
+    (3, ...) alike; ``from_local`` is the inverse.
+    """
+    c, s = _azimuth_cos_sin(points)
+    x, y, z = vectors[0], vectors[1], vectors[2]
+    return _stack([c * x + s * y, c * y - s * x, z], vectors)
+
+
+def from_local(vectors, points):
+    """Inverse of ``to_local``: (radial, tangential, up) at ``points`` -> (x, y, z)."""
+    c, s = _azimuth_cos_sin(points)
+    r, t, z = vectors[0], vectors[1], vectors[2]
+    return _stack([c * r - s * t, s * r + c * t, z], vectors)
+
+
+def _azimuth_cos_sin(points):
+    x, y = points[0], points[1]
+    norm = (x * x + y * y) ** 0.5
+    safe = norm + (norm == 0)  # a point on the axis (an empty pixel) keeps radial = x
+    return x / safe + (norm == 0), y / safe
+
+
+def _stack(parts, like):
+    if isinstance(like, torch.Tensor):
+        return torch.stack(parts)
+    return np.stack(parts)
+
+
 def instance_targets(
     semantic: np.ndarray,
     instance: np.ndarray,
@@ -348,9 +380,12 @@ def instance_targets(
 
     Metric offsets (``xyz`` given, after Milioto et al. / BonnetalPS): the centre is the mean
     3D point of the segment and the offset is centre minus the pixel's point, in metres; it
-    depends on the object's size only. The heatmap peak sits on the segment's pixel whose point
-    lies nearest the 3D centre, so the peak pixel always belongs to the object and its own
-    predicted offset locates the centre in post-processing.
+    depends on the object's size only. It is expressed in the pixel's own frame (``to_local``:
+    along its ray, across it, up), so an object seen at another azimuth, which a range image
+    shows shifted by some columns, asks for the same offsets: the target is as equivariant as
+    the convolutions are. The heatmap peak sits on the segment's pixel whose point lies nearest
+    the 3D centre, so the peak pixel always belongs to the object and its own predicted offset
+    locates the centre in post-processing.
 
     Args:
         semantic, instance: (H, W) labels; mask: (H, W) bool; things: (C,) bool thing classes.
@@ -359,8 +394,8 @@ def instance_targets(
 
     Returns:
         center (1, H, W) float32: max over instances of a Gaussian at each centre (1 at it);
-        offset (2 or 3, H, W) float32: (rows, cols) in pixels, or (x, y, z) in metres with
-        ``xyz``, on instance pixels, else 0.
+        offset (2 or 3, H, W) float32: (rows, cols) in pixels, or (radial, tangential, up) in
+        metres with ``xyz``, on instance pixels, else 0.
     """
     H, W = semantic.shape
     dims = 2 if xyz is None else 3
@@ -380,7 +415,7 @@ def instance_targets(
     else:
         points = xyz[:, rows, cols].astype(np.float64)  # (3, N)
         centroid = np.stack([np.bincount(seg, p) / counts for p in points])  # (3, K)
-        offset[:, rows, cols] = centroid[:, seg] - points
+        offset[:, rows, cols] = to_local(centroid[:, seg] - points, points)
         # The peak pixel of each segment: its point nearest the centroid (one lexsort).
         dist = ((centroid[:, seg] - points) ** 2).sum(0)
         first = np.lexsort((dist, seg))

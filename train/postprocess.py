@@ -7,6 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from adaptlps.shared.range_image import labels_to_points
+from adaptlps.train.data import from_local
 
 
 @torch.no_grad()
@@ -29,15 +30,17 @@ def panoptic_from_outputs(
     2. centres = local maxima of the heatmap (``nms_kernel`` max-pool) above ``threshold``, the
        ``top_k`` highest per image;
     3. each thing pixel joins the centre nearest to where its offset points: with metric
-       offsets (3 channels), its point plus its offset against each centre pixel's point plus
-       that pixel's offset, in metres; with pixel offsets (2 channels), its (row, col) plus its
+       offsets (3 channels, in the pixel's radial/tangential/up frame, ``data.to_local``), its
+       point plus its offset against each centre pixel's point plus that pixel's offset, in
+       metres; with pixel offsets (2 channels), its (row, col) plus its
        offset against the centre pixels (the column seam at 0/W is not wrapped);
     4. with ``majority_vote``, every pixel of an instance takes the instance's majority class.
 
     Args:
         semantic_logits: (B, C, H, W).
         center: (B, 1, H, W) heatmap in [0, 1].
-        offset: (B, 3, H, W) offsets in metres (x, y, z), or (B, 2, H, W) in pixels (row, col).
+        offset: (B, 3, H, W) offsets in metres (radial, tangential, up at each pixel), or
+            (B, 2, H, W) in pixels (row, col).
         things: thing class ids.
         mask: (B, H, W) bool valid pixels, or None (labels outside it are 0).
         xyz: (B, 3, H, W) the pixels' points in metres; required with metric offsets.
@@ -81,7 +84,10 @@ def panoptic_from_outputs(
     if k > 0 and len(p):
         flat_offset = offset.float().reshape(B, offset.shape[1], -1)
         if metric:
-            target = xyz.float().reshape(B, 3, -1) + flat_offset  # (B, 3, HW): where each points
+            points = xyz.float().reshape(B, 3, -1)
+            # offsets are in each pixel's own (radial, tangential, up) frame (data.to_local)
+            world = from_local(flat_offset.transpose(0, 1), points.transpose(0, 1)).transpose(0, 1)
+            target = points + world  # (B, 3, HW): where each pixel points
             vote = target[b, :, p]  # (N, 3)
             centre = target.gather(2, index[:, None, :].expand(B, 3, k)).transpose(1, 2)
             dist = ((vote[:, None, :] - centre[b]) ** 2).sum(-1)  # (N, k)

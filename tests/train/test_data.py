@@ -11,6 +11,7 @@ from adaptlps.train.data import (
     ShardSet,
     collate,
     compute_stats,
+    from_local,
     instance_targets,
     select_stores,
 )
@@ -208,7 +209,9 @@ def test_metric_instance_targets_point_to_the_mean_point():
     car = sem == CAR
     mean = xyz[:, car].mean(1)
     # every car pixel's point plus its offset is the car's mean point; elsewhere 0
-    np.testing.assert_allclose((xyz + offset)[:, car], mean[:, None].repeat(9, 1), atol=1e-5)
+    # (offsets are in each pixel's radial/tangential/up frame)
+    world = from_local(offset[:, car], xyz[:, car])
+    np.testing.assert_allclose((xyz[:, car] + world), mean[:, None].repeat(9, 1), atol=1e-5)
     assert (offset[:, ~car] == 0).all()
     # the peak is the car pixel whose point lies nearest the mean point
     nearest = np.argmin(((xyz[:, car] - mean[:, None]) ** 2).sum(0))
@@ -232,3 +235,21 @@ def test_a_damaged_chunk_is_one_line_naming_the_store(tmp_path, write_store):
     with pytest.raises(DataError, match="range_image, scan 0: damaged chunk") as err:
         ShardSet(stores.train, stats, stores.space).load(0)
     assert "virtual_train.zarr" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_local_offsets_are_the_same_for_an_object_at_any_azimuth():
+    # A car seen at another azimuth is the same pixels shifted by some columns in a range image:
+    # its offsets must be the same numbers there too, or the convolutions cannot share them.
+    sem = np.zeros((4, 16), np.int64)
+    inst = np.zeros((4, 16), np.int64)
+    sem[1:3, 2:6], inst[1:3, 2:6] = CAR, 1
+    mask = np.ones((4, 16), bool)
+    rows, cols = np.mgrid[0:4, 0:16]
+    az = np.pi - 2 * np.pi * (cols + 0.5) / 16
+    xyz = np.stack([10 * np.cos(az), 10 * np.sin(az), -0.1 * rows]).astype(np.float32)
+    _, a = instance_targets(sem, inst, mask, CHALLENGE16.thing_mask(), 1.0, xyz)
+    _, b = instance_targets(
+        np.roll(sem, 7, 1), np.roll(inst, 7, 1), mask, CHALLENGE16.thing_mask(), 1.0, xyz
+    )
+    np.testing.assert_allclose(np.roll(a, 7, 2), b, atol=1e-5)
+    assert np.abs(a).max() > 0.5

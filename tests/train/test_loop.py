@@ -358,7 +358,7 @@ def test_the_offset_head_beats_the_zero_predictor_on_unseen_scans(shards_dir):
     weights = torch.as_tensor(stats.class_weights)
     things = torch.as_tensor(CHALLENGE16.thing_mask())
     rng = np.random.default_rng(0)
-    for _ in range(150):
+    for _ in range(200):
         picks = rng.choice(len(train_set), 4)
         batch = collate([{"source": train_set.load(int(i), rng)} for i in picks])["source"]
         loss, _ = panoptic_loss(model(batch["image"]), batch, weights, things)

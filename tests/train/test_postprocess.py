@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 import torch
 
+from adaptlps.train.data import to_local
 from adaptlps.train.postprocess import panoptic_from_outputs, to_points
 
 CAR, ROAD = 1, 2
@@ -100,8 +101,9 @@ def test_metric_offsets_group_by_points_not_pixels():
     xyz = torch.zeros(1, 3, H, W)
     xyz[0, 0, :, :6], xyz[0, 0, :, 6:] = 5.0, 30.0
     xyz[0, 1] = torch.linspace(-1, 1, W)
-    offset = torch.zeros(1, 3, H, W)
-    offset[0, 1] = -xyz[0, 1] + torch.where(torch.arange(W) < 6, -0.5, 0.5)  # to each car's y
+    world = torch.zeros(1, 3, H, W)
+    world[0, 1] = -xyz[0, 1] + torch.where(torch.arange(W) < 6, -0.5, 0.5)  # to each car's y
+    offset = to_local(world[0], xyz[0])[None]  # offsets live in each pixel's own frame
     s, i = panoptic_from_outputs(logits, heat, offset, (CAR,), nms_kernel=3, xyz=xyz)
     left, right = i[0, :, :6], i[0, :, 6:]
     assert left.unique().numel() == 1 and right.unique().numel() == 1
