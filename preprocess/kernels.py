@@ -535,15 +535,15 @@ def voxel_normals(ijk, pts, min_neighbours, max_radius, linear_ratio=0.05):
 
 
 @numba.njit(cache=True, nogil=True)
-def _eigenvalues(a, out):
-    # Eigenvalues of a symmetric 3x3 matrix, ascending (the trigonometric closed form).
+def _trigonometric(a):
+    # (q, p, phi) of a symmetric 3x3 matrix: its eigenvalues are q + 2 p cos(phi + 2 pi k / 3),
+    # k = 0 the largest and k = 1 the smallest; phi is 0 when p is 0 (a multiple of I).
     p1 = a[0, 1] ** 2 + a[0, 2] ** 2 + a[1, 2] ** 2
     q = (a[0, 0] + a[1, 1] + a[2, 2]) / 3.0
     p2 = (a[0, 0] - q) ** 2 + (a[1, 1] - q) ** 2 + (a[2, 2] - q) ** 2 + 2.0 * p1
     p = np.sqrt(p2 / 6.0)
     if p < 1e-15:
-        out[0] = out[1] = out[2] = q
-        return
+        return q, p, 0.0
     b00 = (a[0, 0] - q) / p
     b11 = (a[1, 1] - q) / p
     b22 = (a[2, 2] - q) / p
@@ -556,7 +556,16 @@ def _eigenvalues(a, out):
         + b02 * (b01 * b12 - b11 * b02)
     )
     r = min(max(det / 2.0, -1.0), 1.0)
-    phi = np.arccos(r) / 3.0
+    return q, p, np.arccos(r) / 3.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _eigenvalues(a, out):
+    # Eigenvalues of a symmetric 3x3 matrix, ascending (the trigonometric closed form).
+    q, p, phi = _trigonometric(a)
+    if p < 1e-15:
+        out[0] = out[1] = out[2] = q
+        return
     hi = q + 2.0 * p * np.cos(phi)
     lo = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
     out[0] = lo
@@ -568,28 +577,12 @@ def _eigenvalues(a, out):
 def _smallest_eigenvector(a, out):
     # Closed form for a symmetric 3x3 matrix (trigonometric eigenvalues, then the eigenvector as
     # the longest cross product of two rows of A - lambda I): ~20x faster than LAPACK per call.
-    p1 = a[0, 1] ** 2 + a[0, 2] ** 2 + a[1, 2] ** 2
-    q = (a[0, 0] + a[1, 1] + a[2, 2]) / 3.0
-    p2 = (a[0, 0] - q) ** 2 + (a[1, 1] - q) ** 2 + (a[2, 2] - q) ** 2 + 2.0 * p1
-    p = np.sqrt(p2 / 6.0)
+    q, p, phi = _trigonometric(a)
     out[0] = 0.0
     out[1] = 0.0
     out[2] = 1.0
     if p < 1e-12:
         return  # isotropic: every direction is an eigenvector
-    b00 = (a[0, 0] - q) / p
-    b11 = (a[1, 1] - q) / p
-    b22 = (a[2, 2] - q) / p
-    b01 = a[0, 1] / p
-    b02 = a[0, 2] / p
-    b12 = a[1, 2] / p
-    det = (
-        b00 * (b11 * b22 - b12 * b12)
-        - b01 * (b01 * b22 - b12 * b02)
-        + b02 * (b01 * b12 - b11 * b02)
-    )
-    r = min(max(det / 2.0, -1.0), 1.0)
-    phi = np.arccos(r) / 3.0
     lam = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
     r0x, r0y, r0z = a[0, 0] - lam, a[0, 1], a[0, 2]
     r1x, r1y, r1z = a[0, 1], a[1, 1] - lam, a[1, 2]

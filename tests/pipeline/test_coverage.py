@@ -70,11 +70,8 @@ def test_sparse_rings_are_covered():
     assert cov["ratio"] >= 0.9, cov
 
 
-def test_dense_map_keeps_small_surfels():
-    # A densely sampled plane: every voxel has neighbours all round, so gaps stay at the voxel
-    # spacing and surfels as small as before (silhouettes do not grow).
-    cfg = MapConfig()
-    pts = grid_plane()
+def _map_tiles(pts, cfg, source):
+    # The static map of one scan's points (class 11, seen from the origin) as tiles.
     sp = StaticPoints(
         pts,
         np.zeros(len(pts), np.float32),
@@ -82,9 +79,15 @@ def test_dense_map_keeps_small_surfels():
         np.zeros(len(pts), np.uint32),
         np.eye(4),
     )
-    tiles = list(
-        aggregate_static_map([sp], np.zeros((1, 3)), cfg, 0.0, source_sensor=preset("hdl64"))
-    )
+    return list(aggregate_static_map([sp], np.zeros((1, 3)), cfg, 0.0, source_sensor=source))
+
+
+def test_dense_map_keeps_small_surfels():
+    # A densely sampled plane: every voxel has neighbours all round, so gaps stay at the voxel
+    # spacing and surfels as small as before (silhouettes do not grow).
+    cfg = MapConfig()
+    pts = grid_plane()
+    tiles = _map_tiles(pts, cfg, preset("hdl64"))
     gap = np.concatenate([t.gap for t in tiles])
     normal = np.concatenate([t.normal for t in tiles])
     assert np.median(gap) == pytest.approx(cfg.voxel_m, rel=0.15)
@@ -102,16 +105,7 @@ def test_ring_voxels_get_gaps_across_the_rings():
     r = 35.0  # the beam gap (0.24 m) exceeds the voxel spacing along the ring (0.1-0.14 m)
     az = np.radians(np.arange(0, 360, 0.18))
     pts = np.c_[r * np.cos(az), r * np.sin(az), np.full(az.size, -1.73)].astype(np.float32)
-    sp = StaticPoints(
-        pts,
-        np.zeros(len(pts), np.float32),
-        np.full(len(pts), 11, np.uint8),
-        np.zeros(len(pts), np.uint32),
-        np.eye(4),
-    )
-    tiles = list(
-        aggregate_static_map([sp], np.zeros((1, 3)), MapConfig(), 0.0, source_sensor=source)
-    )
+    tiles = _map_tiles(pts, MapConfig(), source)
     gap = np.concatenate([t.gap for t in tiles])
     normal = np.concatenate([t.normal for t in tiles])
     p = np.concatenate([t.points for t in tiles])
