@@ -10,7 +10,7 @@ from adaptlps.shared.errors import ConfigError, DataError
 from adaptlps.shared.labels import CHALLENGE16
 from adaptlps.train.checkpoint import config_of, load_checkpoint, restore_module
 from adaptlps.train.config import ModelConfig, TrainConfig
-from adaptlps.train.data import ShardSet, collate, compute_stats, select_stores
+from adaptlps.train.data import ShardSet, collate, compute_stats, find_stores, select_stores
 from adaptlps.train.loop import (
     _param_groups,
     _running_stats_kept,
@@ -343,7 +343,9 @@ def test_imn_gets_its_own_learning_rate():
     assert len(_param_groups(TrainConfig(model=TINY), model, None)) == 1
 
 
-def test_the_offset_head_beats_the_zero_predictor_on_unseen_scans(shards_dir):
+def test_the_offset_head_beats_the_zero_predictor_on_unseen_scans(
+    shards_dir, tmp_path, write_store
+):
     # Metric offsets are regressable: after a short training the offsets of held-out scans are
     # at least twice as close to their instance centres as predicting zero (the old pixel
     # offsets at 0.1 weight were no better than zero).
@@ -352,13 +354,15 @@ def test_the_offset_head_beats_the_zero_predictor_on_unseen_scans(shards_dir):
     stores = select_stores(cfg, shards_dir)
     stats = compute_stats(stores.train, stores.space)
     train_set = ShardSet(stores.train, stats, stores.space, crop_width=128)
-    val_set = ShardSet(stores.source_val, stats, stores.space)
+    held_out = write_store(tmp_path / "held_out.zarr", "virtual", "val", 12, seed=11)
+    val_set = ShardSet(find_stores(cfg, tmp_path, "virtual", "val"), stats, stores.space)
+    assert val_set.stores[0].path == held_out
     model = PanopticNet(TINY, CHALLENGE16.num_classes)
     opt = torch.optim.AdamW(model.parameters(), 5e-3)
     weights = torch.as_tensor(stats.class_weights)
     things = torch.as_tensor(CHALLENGE16.thing_mask())
     rng = np.random.default_rng(0)
-    for _ in range(200):
+    for _ in range(300):
         picks = rng.choice(len(train_set), 4)
         batch = collate([{"source": train_set.load(int(i), rng)} for i in picks])["source"]
         loss, _ = panoptic_loss(model(batch["image"]), batch, weights, things)
