@@ -142,7 +142,9 @@ def test_settings_keys_are_train_config_fields(full):
 def test_fine_tuning_runs_get_the_adapt_settings(full):
     for run in full.runs:
         tuned = bool(run.init_from)
-        assert (run.settings.get("optimizer") == "adam") == tuned, run.name
+        # every run takes [benchmark.train]; fine-tuning adds [benchmark.adapt] on top
+        assert run.settings.get("optimizer") == "adamw", run.name
+        assert (run.settings.get("lr") == 5e-4) == tuned, run.name
 
 
 def test_pdc_lite_effect_and_its_section(full, tmp_path):

@@ -343,6 +343,7 @@ def test_imn_gets_its_own_learning_rate():
     assert len(_param_groups(TrainConfig(model=TINY), model, None)) == 1
 
 
+@pytest.mark.slow  # 300 training steps: about a minute on two cores
 def test_the_offset_head_beats_the_zero_predictor_on_unseen_scans(
     shards_dir, tmp_path, write_store
 ):
