@@ -8,9 +8,10 @@ weights at the start and the end) and says, per part:
   single change (an optimiser whose steps are capped at lr x steps shows here);
 - ``losses``: each logged term's first and last epoch mean and its relative change; a term is
   *flat* when it moved by less than ``flat_tolerance`` of its first value;
-- ``adaptation``: the adaptation terms of the method (OT, IMN, GCA, the domain loss) with
-  their own verdict, the OT plan's mass, and UDABP's domain-classifier accuracy (``above
-  chance`` when its best epoch mean exceeds 0.5 by ``chance_margin``).
+- ``adaptation``: the adaptation terms of the method (OT, IMN, GCA) with their own verdict (a
+  term counts when it fell by ``flat_tolerance`` or more; flat or rising is not learned), the OT
+  plan's mass, and UDABP's domain-classifier accuracy (``above chance`` when its best epoch mean
+  exceeds 0.5 by ``chance_margin``).
 
 Nothing here reads labels of any split; it only summarises the training record.
 """
@@ -22,11 +23,13 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-# Adaptation terms per method, as adapt.py logs them.
+# Adaptation terms per method, as adapt.py logs them, that must fall for the adaptation to count.
+# UDABP's domain loss is adversarial (it rises as the features align): its evidence is the
+# domain classifier's accuracy above chance instead.
 ADAPTATION_TERMS = {
     "adaptlps": ("ot", "imn"),
     "gca": ("gca",),
-    "udabp": ("udabp",),
+    "udabp": (),
 }
 NOT_LOSSES = (
     "ot_mass",
@@ -107,10 +110,11 @@ def learning_report(
             "last": acc[-1],
             "above_chance": max(acc) > 0.5 + chance_margin,
         }
-    if terms:
-        flat = [t for t in terms if t in curves and curves[t]["flat"]]
-        adaptation["flat_terms"] = flat
-        adaptation["learned"] = not flat and (
+    if method in ADAPTATION_TERMS:
+        # A term counts as learned when it fell by at least the tolerance: flat or rising is not.
+        stalled = [t for t in terms if t in curves and curves[t]["change"] > -flat_tolerance]
+        adaptation["flat_terms"] = stalled
+        adaptation["learned"] = not stalled and (
             "domain_acc" not in adaptation or adaptation["domain_acc"]["above_chance"]
         )
         report["adaptation"] = adaptation
@@ -138,6 +142,12 @@ def format_report(report: Mapping) -> str:
                 f"  domain classifier accuracy {d['first']:.2f} -> best {d['best']:.2f} -> "
                 f"{d['last']:.2f} ({'above' if d['above_chance'] else 'AT'} chance)"
             )
-        verdict = "learned" if a["learned"] else f"DID NOT LEARN (flat: {a['flat_terms']})"
+        verdict = (
+            "learned"
+            if a["learned"]
+            else f"DID NOT LEARN (did not fall: {a['flat_terms']})"
+            if a["flat_terms"]
+            else "DID NOT LEARN (domain classifier at chance)"
+        )
         lines.append(f"  adaptation: {verdict}")
     return "\n".join(lines)

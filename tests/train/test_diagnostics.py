@@ -27,6 +27,9 @@ def test_flat_adaptation_losses_are_reported_as_not_learned():
     assert "DID NOT LEARN" in format_report(flat)
     ok = learning_report("adaptlps", _history(ot=[4.0, 2.0], imn=[1.0, 0.3]), w, moved)
     assert ok["adaptation"]["learned"] is True and "learned" in format_report(ok)
+    rising = learning_report("adaptlps", _history(ot=[3.47, 3.79], imn=[0.32, 0.06]), w, moved)
+    assert rising["losses"]["ot"]["flat"] is False  # it moved, but the wrong way
+    assert rising["adaptation"]["flat_terms"] == ["ot"] and not rising["adaptation"]["learned"]
 
 
 def test_a_domain_classifier_at_chance_has_not_learned():
@@ -34,6 +37,7 @@ def test_a_domain_classifier_at_chance_has_not_learned():
     chance = learning_report("udabp", _history(udabp=[0.69, 0.60], domain_acc=[0.5, 0.52]), w, w)
     assert chance["adaptation"]["domain_acc"]["above_chance"] is False
     assert chance["adaptation"]["learned"] is False
+    assert "domain classifier at chance" in format_report(chance)
     above = learning_report("udabp", _history(udabp=[0.69, 0.60], domain_acc=[0.5, 0.8]), w, w)
     assert above["adaptation"]["learned"] is True
     assert loss_curves([]) == {} and "adaptation" not in learning_report("oracle", [], w, w)
