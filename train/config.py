@@ -185,6 +185,9 @@ class TrainConfig:
     seed: int = 0
     workers: int = 2
     amp: bool = True  # bfloat16 autocast on CUDA (ignored on CPU)
+    # NHWC convolutions: on 2 CPU cores evaluation 18 -> 29 scans/s, a training step -3%
+    # (benchmarks/bench_train.py --cpu-options; CPU bf16 autocast was 6x slower there)
+    channels_last: bool = True
     device: str = "auto"  # auto, cpu, cuda
     progress: bool = True
     out_dir: str = "runs/default"

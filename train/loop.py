@@ -183,7 +183,7 @@ def train(
         )
 
     # 3. Model, adapter, optimiser; then resume.
-    model = build_model(cfg, space.num_classes).to(device)
+    model = build_model(cfg, space.num_classes).to(device, memory_format=_memory_format(cfg))
     if world > 1 and device.type == "cuda":
         # One set of batch statistics across the ranks' slices of each batch.
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
@@ -333,7 +333,7 @@ def train(
 
         # One step: source batch (task loss), target batch (adaptation loss), update.
         t_step = time.perf_counter()
-        batch = _to_device(next(batches), device)
+        batch = _to_device(next(batches), device, _memory_format(cfg))
         lr = lr_at(cfg, step, total_steps, steps_per_epoch)
         for group in optimizer.param_groups:
             group["lr"] = lr * group["lr_scale"]
@@ -435,7 +435,7 @@ def evaluate(
         loader = eval_loader(shards, cfg.eval_batch_size, cfg.workers)
     for batch in loader:
         b = batch["source"]
-        image = b["image"].to(device)
+        image = b["image"].to(device).contiguous(memory_format=_memory_format(cfg))
         if adapter is not None:
             image = adapter.prepare_target(image)
         with autocast:
@@ -535,7 +535,7 @@ def load_for_evaluation(
             f"has {space.num_classes}"
         )
     stats = DataStats.from_dict(state["data_stats"])
-    model = build_model(cfg, space.num_classes).to(device)
+    model = build_model(cfg, space.num_classes).to(device, memory_format=_memory_format(cfg))
     restore_module(model, state["model"], "model", path)
     adapter = None
     if state["adapter"] is not None:
@@ -651,7 +651,8 @@ def _check_replicas(model: torch.nn.Module, world: int) -> None:
     # Every rank must hold the same weights; a mismatch means the gradient reduction is broken.
     if world <= 1:
         return
-    flat = torch.nn.utils.parameters_to_vector(model.parameters()).detach()
+    # reshape, not parameters_to_vector's view: channels_last weights are not contiguous
+    flat = torch.cat([p.detach().reshape(-1) for p in model.parameters()])
     reference = flat.clone()
     torch.distributed.broadcast(reference, 0)
     if not torch.equal(flat, reference):
@@ -790,14 +791,18 @@ class _PreparedBatches:
                 adapter.train(training)
 
 
-def _to_device(batch: dict, device: torch.device) -> dict:
-    return {
-        side: {
-            k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v
-            for k, v in b.items()
-        }
-        for side, b in batch.items()
-    }
+def _memory_format(cfg: TrainConfig) -> torch.memory_format:
+    return torch.channels_last if cfg.channels_last else torch.contiguous_format
+
+
+def _to_device(batch: dict, device: torch.device, memory_format=torch.contiguous_format) -> dict:
+    def move(k, v):
+        if not isinstance(v, torch.Tensor):
+            return v
+        v = v.to(device, non_blocking=True)
+        return v.contiguous(memory_format=memory_format) if k == "image" else v
+
+    return {side: {k: move(k, v) for k, v in b.items()} for side, b in batch.items()}
 
 
 def _check_finite(train_logs: dict, epoch: int) -> None:
