@@ -52,8 +52,6 @@ class ModelConfig:
             (narrower, because full-resolution convolutions dominate the cost).
         stage_mults: width multipliers of the encoder stages at output strides 2..32.
         row_stride_cap: the largest downsampling along the rows (range images are 32-64 rows).
-        instance_decoder: the centre and offset heads get their own decoder levels at strides
-            2 and 1 instead of sharing the semantic head's.
     """
 
     width: int = 16
@@ -62,7 +60,6 @@ class ModelConfig:
     head_width: int = 16
     stage_mults: tuple[int, ...] = (1, 2, 3, 4, 4)
     row_stride_cap: int = 4
-    instance_decoder: bool = False
 
     def __post_init__(self):
         if min(self.width, self.depth, self.decoder_width, self.head_width) < 1:

@@ -415,12 +415,12 @@ def instance_targets(
     else:
         points = xyz[:, rows, cols].astype(np.float64)  # (3, N)
         centroid = np.stack([np.bincount(seg, p) / counts for p in points])  # (3, K)
-        offset[:, rows, cols] = to_local(centroid[:, seg] - points, points)
+        to_centre = centroid[:, seg] - points
+        offset[:, rows, cols] = to_local(to_centre, points)
         # The peak pixel of each segment: its point nearest the centroid (one lexsort).
-        dist = ((centroid[:, seg] - points) ** 2).sum(0)
-        first = np.lexsort((dist, seg))
-        starts = np.searchsorted(seg[first], np.arange(len(counts)))
-        c_row, c_col = rows[first[starts]].astype(np.float64), cols[first[starts]].astype(float)
+        first = np.lexsort(((to_centre**2).sum(0), seg))
+        peak = first[np.searchsorted(seg[first], np.arange(len(counts)))]
+        c_row, c_col = rows[peak].astype(np.float64), cols[peak].astype(np.float64)
     # Separable Gaussians: (K, H) x (K, W) -> max over K of their outer products.
     g_row = np.exp(-((np.arange(H)[None] - c_row[:, None]) ** 2) / (2 * sigma**2))
     g_col = np.exp(-((np.arange(W)[None] - c_col[:, None]) ** 2) / (2 * sigma**2))
@@ -440,6 +440,8 @@ class ShardSet:
         sigma: centre heatmap sigma in pixels.
         with_points: also return the per-point arrays (evaluation on every point).
         offsets: ``metric`` (3D offsets in metres) or ``pixel`` targets (``instance_targets``).
+        targets: compute the centre and offset targets (training); evaluation and calibration
+            sets leave them out.
     """
 
     def __init__(
@@ -452,9 +454,11 @@ class ShardSet:
         sigma: float = 2.0,
         with_points: bool = False,
         offsets: str = "metric",
+        targets: bool = True,
     ):
         self.stores = tuple(stores)
         self.metric = offsets == "metric"
+        self.targets = targets
         self.stats = stats
         self.things = space.thing_mask()
         self.crop_width = crop_width
@@ -481,7 +485,8 @@ class ShardSet:
         Returns:
             A dict of numpy arrays: image (5, H, W) float32 (normalised), xyz (3, H, W) float32
             (the points in metres, 0 outside the mask), mask (H, W) bool, semantic and instance
-            (H, W) int64, center (1, H, W), offset (3 or 2, H, W), index; with points also
+            (H, W) int64, index; with ``targets`` center (1, H, W) and offset (3 or 2, H, W);
+            with points also
             point_row, point_col (N,) int64 and point_semantic, point_instance (N,) int64.
         """
         group, i = self._locate(index)
@@ -508,19 +513,18 @@ class ShardSet:
         image = np.where(mask[None], image, 0).astype(np.float32)
         semantic = np.where(mask, semantic, 0)
         instance = np.where(mask, instance, 0)
-        center, offset = instance_targets(
-            semantic, instance, mask, self.things, self.sigma, xyz if self.metric else None
-        )
         out = {
             "image": image,
             "xyz": xyz,
             "mask": mask,
             "semantic": semantic,
             "instance": instance,
-            "center": center,
-            "offset": offset,
             "index": index,
         }
+        if self.targets:
+            out["center"], out["offset"] = instance_targets(
+                semantic, instance, mask, self.things, self.sigma, xyz if self.metric else None
+            )
         if self.with_points and rng is None:
             lo, hi = (int(v) for v in _read(group, "point_offset", slice(i, i + 2), where))
             for name in ("point_row", "point_col", "point_semantic", "point_instance"):

@@ -140,20 +140,14 @@ def train(
         if state or init
         else compute_stats(stores.train, space, cfg.class_weight_power)
     )
-    train_set = ShardSet(
-        stores.train, stats, space, cfg.crop_width, cfg.flip, cfg.center_sigma, offsets=cfg.offsets
-    )
-    target_set = None
-    if cfg.adapts:
-        target_set = ShardSet(
-            stores.target_train,
-            stats,
-            space,
-            cfg.crop_width,
-            cfg.flip,
-            cfg.center_sigma,
-            offsets=cfg.offsets,
+
+    def augmented(infos) -> ShardSet:
+        return ShardSet(
+            infos, stats, space, cfg.crop_width, cfg.flip, cfg.center_sigma, offsets=cfg.offsets
         )
+
+    train_set = augmented(stores.train)
+    target_set = augmented(stores.target_train) if cfg.adapts else None
     steps_per_epoch = cfg.steps_per_epoch or len(train_set) // (cfg.batch_size * world)
     if steps_per_epoch == 0:
         raise DataError(
@@ -163,8 +157,8 @@ def train(
         )
     total_steps = cfg.steps or cfg.epochs * steps_per_epoch
     val_sets = {
-        "source_val": ShardSet(stores.source_val, stats, space, with_points=cfg.eval_on_points),
-        "target_val": ShardSet(stores.target_val, stats, space, with_points=cfg.eval_on_points),
+        name: ShardSet(infos, stats, space, with_points=cfg.eval_on_points, targets=False)
+        for name, infos in (("source_val", stores.source_val), ("target_val", stores.target_val))
     }
     val_sets = {k: v for k, v in val_sets.items() if len(v)}
     val_loaders = {
@@ -175,7 +169,7 @@ def train(
     if cfg.calibrates and "target_val" in val_sets:
         if not stores.target_train:
             raise DataError(shards_dir, "PDC-Lite recalibrates on target/train scans: none found")
-        calibration_set = ShardSet(stores.target_train, stats, space)
+        calibration_set = ShardSet(stores.target_train, stats, space, targets=False)
     split, metric = cfg.selection
     if split not in val_sets:
         raise DataError(
@@ -194,21 +188,16 @@ def train(
         optimizer = torch.optim.SGD(
             groups, lr=cfg.base_lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay
         )
-    elif cfg.optimizer == "adam":
-        optimizer = torch.optim.Adam(
-            groups, lr=cfg.base_lr, betas=(0.9, 0.99), weight_decay=cfg.weight_decay
-        )
     else:
-        optimizer = torch.optim.AdamW(
-            groups, lr=cfg.base_lr, betas=(0.9, 0.99), weight_decay=cfg.weight_decay
-        )
+        adam = torch.optim.Adam if cfg.optimizer == "adam" else torch.optim.AdamW
+        optimizer = adam(groups, lr=cfg.base_lr, betas=(0.9, 0.99), weight_decay=cfg.weight_decay)
     class_weights = torch.as_tensor(stats.class_weights, device=device)
     things = torch.as_tensor(space.thing_mask(), device=device)
     step, history = 0, []
     early = {"best": -math.inf, "best_epoch": 0, "bad": 0}
     if init is not None:
         restore_module(model, init["model"], "model", Path(cfg.init_from))
-        if getattr(adapter, "target_stats", None) is not None:
+        if _target_stats(adapter) is not None:
             adapter.target_stats.reset_from(model)
     if state:
         restore_module(model, state["model"], "model", last_path)
@@ -546,13 +535,14 @@ def load_for_evaluation(
         calibration = "pdc-lite" if cfg.calibrates else "none"
     if calibration not in ("none", "pdc-lite", "pdc"):
         raise ConfigError(f"calibration must be auto, none, pdc-lite or pdc, got {calibration!r}")
-    if role == "target" and getattr(adapter, "target_stats", None) is not None:
-        model = adapter.target_stats.applied_to(model).eval()
+    cal = None
     if calibration != "none":
-        cal = ShardSet(find_stores(cfg, shards_dir, role, "train"), stats, space)
-        model = _calibrated(
-            model, adapter, cal, cfg, device, mode="first" if calibration == "pdc-lite" else "all"
-        )
+        cal = ShardSet(find_stores(cfg, shards_dir, role, "train"), stats, space, targets=False)
+    mode = "first" if calibration == "pdc-lite" else "all"
+    if role == "target":  # the run's target statistics apply to target scans only
+        model = _target_model(model, adapter, cal, cfg, device, mode)
+    elif cal is not None:
+        model = _calibrated(model, adapter, cal, cfg, device, mode=mode)
     return EvalModel(model, adapter, cfg, space, stats, calibration, device)
 
 
@@ -582,9 +572,7 @@ def evaluate_checkpoint(
     """
     m = load_for_evaluation(path, shards_dir, calibration, role, dataset, workers)
     stores = find_stores(m.cfg, shards_dir, role, split)
-    shards = ShardSet(
-        stores, m.stats, m.space, with_points=m.cfg.eval_on_points, offsets=m.cfg.offsets
-    )
+    shards = ShardSet(stores, m.stats, m.space, with_points=m.cfg.eval_on_points, targets=False)
     metrics = evaluate(m.model, shards, m.cfg, m.space, m.device, adapter=m.adapter)
     return {
         "checkpoint": str(path),
@@ -682,22 +670,27 @@ def _param_groups(cfg: TrainConfig, model: torch.nn.Module, adapter) -> list[dic
     return groups
 
 
+def _target_stats(adapter):
+    # The run's target batch-norm statistics (target_bn = "domain"), or None.
+    return getattr(adapter, "target_stats", None)
+
+
 def _target_batch_norm(model: torch.nn.Module, adapter, cfg: TrainConfig):
     # How a target batch passes the batch norms in training (TrainConfig.target_bn).
-    stats = getattr(adapter, "target_stats", None)
+    stats = _target_stats(adapter)
     if stats is not None:
         return stats.swapped_in(model)
     return _running_stats_kept(model, cfg.target_bn == "batch")
 
 
-def _target_model(model, adapter, calibration_set, cfg: TrainConfig, device):
+def _target_model(model, adapter, calibration_set, cfg: TrainConfig, device, mode="first"):
     # The network as it meets target scans: target batch-norm statistics where the run kept
-    # them, then PDC-Lite where the run recalibrates.
-    stats = getattr(adapter, "target_stats", None)
+    # them, then PDC-Lite (mode "first") or PDC ("all") where it recalibrates.
+    stats = _target_stats(adapter)
     if stats is not None:
         model = stats.applied_to(model).eval()
     if calibration_set is not None:
-        model = _calibrated(model, adapter, calibration_set, cfg, device)
+        model = _calibrated(model, adapter, calibration_set, cfg, device, mode=mode)
     return model
 
 

@@ -64,7 +64,8 @@ class PanopticNet(nn.Module):
         cfg: widths and depths.
         num_classes: classes including the ignore class 0 (17 for challenge16).
         in_channels: 5 (range, x, y, z, intensity).
-        offset_dims: 3 for metric offsets (x, y, z in metres), 2 for pixel offsets (row, col).
+        offset_dims: 3 for metric offsets (radial, tangential, up in metres, in each pixel's own
+            frame: data.to_local), 2 for pixel offsets (row, col).
 
     The first module of ``modules()`` with batch norm is ``stem[1]`` (``first_bn``): it normalises
     the first convolution of the raw input, the layer PDC-Lite recalibrates on target data.
@@ -97,19 +98,6 @@ class PanopticNet(nn.Module):
         self.refine = nn.ModuleList(_conv_bn(n, n) for n in dec[:-1])
         self.narrow = _conv_bn(D, Dh, kernel=1)  # stride 4 -> 2: D to Dh channels
         self.semantic_head = nn.Conv2d(Dh, num_classes, 1)
-        # The instance branch's own strides 2 and 1 (Panoptic-DeepLab's dual decoder, cut to the
-        # two full-resolution levels): shared features there are pulled towards the semantic
-        # boundaries, and the offsets, which need each pixel's place within its object, learn
-        # slowly from them.
-        self.instance_decoder = None
-        if cfg.instance_decoder:
-            self.instance_decoder = nn.ModuleDict(
-                {
-                    "narrow": _conv_bn(D, Dh, kernel=1),
-                    "laterals": nn.ModuleList(_conv_bn(c, Dh, kernel=1) for c in chans[:2]),
-                    "refine": nn.ModuleList(_conv_bn(Dh, Dh) for _ in range(2)),
-                }
-            )
         self.instance_head = nn.Sequential(_conv_bn(Dh, Dh), nn.Conv2d(Dh, 1 + offset_dims, 1))
         # Start the centre heatmap near 0 (sigmoid(-4) ~ 0.02), as most pixels are no centre.
         with torch.no_grad():
@@ -140,8 +128,8 @@ class PanopticNet(nn.Module):
             ``semantic_logits``: (B, num_classes, H, W);
             ``center``: (B, 1, H, W) centre heatmap in [0, 1] (sigmoid applied);
             ``center_logits``: (B, 1, H, W) the same before the sigmoid (for the loss);
-            ``offset``: (B, offset_dims, H, W) offsets to the instance centre: (x, y, z) in
-            metres, or (row, col) in pixels.
+            ``offset``: (B, offset_dims, H, W) offsets to the instance centre: (radial,
+            tangential, up) in metres in each pixel's frame, or (row, col) in pixels.
         """
         skips = [self.stem(image)]
         for stage in self.stages:
@@ -158,15 +146,7 @@ class PanopticNet(nn.Module):
             stride = 2**k
             if stride in FEATURE_STRIDES:
                 features[stride] = x
-        y = x
-        if self.instance_decoder is not None:
-            dec = self.instance_decoder
-            y = dec["narrow"](features[4])
-            for k in (1, 0):
-                lateral = dec["laterals"][k](skips[k])
-                y = F.interpolate(y, size=lateral.shape[-2:], mode="bilinear", align_corners=False)
-                y = dec["refine"][k](y + lateral)
-        instance = self.instance_head(y)
+        instance = self.instance_head(x)
         return {
             "features": {s: features[s] for s in FEATURE_STRIDES},
             "pre_logits": x,

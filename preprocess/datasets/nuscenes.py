@@ -375,15 +375,20 @@ def _read_disk_index(table_dir: Path, sweeps: bool, stamp: tuple) -> _Index | No
         with np.load(path, allow_pickle=False) as z:
             a = {k: z[k] for k in z.files}
         frames: dict[str, list[tuple]] = {}
-        for k in range(len(a["f_stamp"])):
-            frames.setdefault(str(a["f_scene"][k]), []).append(
-                (
-                    int(a["f_stamp"][k]),
-                    str(a["f_token"][k]),
-                    str(a["f_file"][k]),
-                    a["f_pose"][k],
-                    str(a["f_sample"][k]),
-                )
+        # tolist() once per column: indexing numpy arrays element by element costs about a
+        # microsecond each, over hundreds of thousands of sample_data rows
+        columns = zip(
+            a["f_scene"].tolist(),
+            a["f_stamp"].tolist(),
+            a["f_token"].tolist(),
+            a["f_file"].tolist(),
+            list(a["f_pose"]),
+            a["f_sample"].tolist(),
+            strict=True,
+        )
+        for scene, stamp, token, file, pose, sample in columns:
+            frames.setdefault(str(scene), []).append(
+                (int(stamp), str(token), str(file), pose, str(sample))
             )
         categories = json.loads(str(a["categories"]))
         boxes = a["boxes"] if bool(a["has_boxes"]) else None
