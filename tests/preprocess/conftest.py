@@ -1,4 +1,5 @@
-"""Fixtures for the reader tests: the real sample scans, and tiny native-format datasets.
+"""Fixtures of the preprocess tests: the real sample scans, tiny native-format datasets, and
+the pipeline tests' tiny known world (pipeline_world.py) with its configs.
 
 The tiny datasets are written into tmp_path in each dataset's own layout (SPEC-datasets.md
 2.1-2.3) with known poses and labels, so the readers' conversions can be checked exactly.
@@ -8,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,6 +17,11 @@ import numpy as np
 import pytest
 
 from adaptlps.shared.geometry import make_pose, rot_to_quat, rot_z
+from adaptlps.shared.sensors import preset
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import pipeline_world  # noqa: E402
 
 REAL = Path(__file__).parents[2].parent / "shared" / "data" / "real"
 
@@ -458,3 +465,30 @@ def write_pandaset(root: Path, sequence="001", n_frames=2, seed=0) -> TinyPandaS
 def tiny_pandaset(tmp_path) -> TinyPandaSet:
     """A 2-frame PandaSet sequence 001 with poses, semseg and cuboids (known instance answer)."""
     return write_pandaset(tmp_path / "pandaset")
+
+
+# --- the pipeline tests' world -----------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def world_roots(tmp_path_factory) -> dict[str, Path]:
+    """A source (hdl64, 12 frames) and a target (hdl32, 4 frames) sequence of the test world."""
+    root = tmp_path_factory.mktemp("world")
+    pipeline_world.write_kitti(root / "src", "00", preset("hdl64"), pipeline_world.SRC_FRAMES)
+    pipeline_world.write_kitti(root / "tgt", "00", preset("hdl32"), pipeline_world.TGT_FRAMES)
+    return {"src": root / "src", "tgt": root / "tgt"}
+
+
+@pytest.fixture
+def write_config(tmp_path, world_roots):
+    """``write_config(extra="", **kw) -> path`` of a pipelines.toml in tmp_path."""
+
+    def make(extra: str = "", name: str = "pipelines.toml", **kw) -> Path:
+        path = tmp_path / name
+        text = pipeline_world.config_text(
+            world_roots["src"], world_roots["tgt"], tmp_path, extra, **kw
+        )
+        path.write_text(text)
+        return path
+
+    return make

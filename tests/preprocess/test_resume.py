@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from conftest import config_text
+from pipeline_world import config_text
 
 from adaptlps.preprocess.config import load_config
 from adaptlps.preprocess.runner import Pipeline, make_executor

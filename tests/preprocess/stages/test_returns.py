@@ -18,7 +18,7 @@ from adaptlps.preprocess.stages.returns import (
 from adaptlps.shared.sensors import preset
 
 REAL_NUSCENES = (
-    Path(__file__).resolve().parents[3]
+    Path(__file__).resolve().parents[4]
     / "shared/data/real/nuscenes/samples/LIDAR_TOP"
     / "n015-2018-07-24-11-22-45+0800__LIDAR_TOP__1532402927647951.pcd.bin"
 )

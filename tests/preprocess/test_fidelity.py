@@ -1,7 +1,7 @@
 import numpy as np
 import pipeline_world
 import pytest
-from conftest import SRC_FRAMES, config_text
+from pipeline_world import SRC_FRAMES, config_text
 
 from adaptlps.preprocess import fidelity as F
 from adaptlps.preprocess.config import load_config

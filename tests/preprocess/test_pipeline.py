@@ -7,7 +7,7 @@ import numpy as np
 import pipeline_world
 import pytest
 import zarr
-from conftest import config_text
+from pipeline_world import config_text
 
 from adaptlps.preprocess.config import load_config
 from adaptlps.preprocess.runner import Pipeline, SerialExecutor, _contiguous

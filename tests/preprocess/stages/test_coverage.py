@@ -16,7 +16,7 @@ from adaptlps.preprocess.stages.raycast import surfel_half_size
 from adaptlps.shared.labels import CHALLENGE16, SEM13
 from adaptlps.shared.sensors import preset
 
-REAL_KITTI = Path(__file__).resolve().parents[3] / "shared" / "data" / "real" / "semantickitti"
+REAL_KITTI = Path(__file__).resolve().parents[4] / "shared" / "data" / "real" / "semantickitti"
 
 
 def ring_scan(sensor, height=1.73, radius_m=30.0):

@@ -174,3 +174,35 @@ def write_kitti(
         (seq / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
     (seq / "times.txt").write_text("\n".join(f"{0.1 * i:.6f}" for i in range(n_frames)) + "\n")
     return poses
+
+
+SRC_FRAMES = 12
+TGT_FRAMES = 4
+
+
+def config_text(
+    src: Path, tgt: Path, out: Path, extra: str = "", workers: int = 1, chunk: int = 5
+) -> str:
+    """A pipelines.toml for the test world (``extra`` is appended: stage tables, ...)."""
+    return f"""
+default_pair = "a-to-b"
+[run]
+cache_dir = "{out / "cache"}"
+shards_dir = "{out / "shards"}"
+workers = {workers}
+chunk_scans = {chunk}
+[datasets.a]
+format = "semantickitti"
+root = "{src}"
+sensor = "hdl64"
+split = {{ train = ["00"] }}
+[datasets.b]
+format = "semantickitti"
+root = "{tgt}"
+sensor = "hdl32"
+split = {{ train = ["00"] }}
+[pairs.a-to-b]
+source = "a"
+target = "b"
+{extra}
+"""
