@@ -10,7 +10,7 @@ import torch
 from adaptlps.shared.labels import label_space
 from adaptlps.train.checkpoint import config_of, load_checkpoint
 from adaptlps.train.data import DataStats, ShardSet, find_stores
-from adaptlps.train.loop import load_for_evaluation, panoptic_of
+from adaptlps.train.evaluate import load_for_evaluation, panoptic_of
 
 __all__ = ["predict_scan", "target_scan"]
 

@@ -5,7 +5,7 @@ PDC-Lite (first layer), PDC (every layer, progressively) with the forward cut af
 being calibrated, and PDC with full passes (the paper's cost model).
 
 With --checkpoint and --shards it also evaluates a trained run with no calibration, PDC-Lite and
-PDC (adaptlps.train.loop.evaluate_checkpoint), printing target PQ and mIoU next to the time.
+PDC (adaptlps.train.evaluate.evaluate_checkpoint), printing target PQ and mIoU next to the time.
 
     python benchmarks/bench_pdc.py [--batches 32] [--batch-size 4] [--preset cpu|gpu]
     python benchmarks/bench_pdc.py --checkpoint runs/a/best.pt --shards shards/
@@ -87,7 +87,7 @@ def main() -> None:
     print(f"load average {os.getloadavg()[0]:.2f}")
 
     if args.checkpoint and args.shards:
-        from adaptlps.train.loop import evaluate_checkpoint
+        from adaptlps.train.evaluate import evaluate_checkpoint
 
         for calibration in ("none", "pdc-lite", "pdc"):
             t, res = timed(

@@ -27,11 +27,8 @@ gives the paper's end-to-end-only IMN). Without it IMN would receive no gradient
 ablation's M3/M4 (IMN without MS-FSOT). Its affine part is a running least-squares fit of that
 map (like batch-norm statistics), the encoder-decoder learns the rest by gradient.
 
-Knobs read with defaults where TrainConfig does not have them (yet): ``ot_max_samples`` (1024,
-the cap on samples per domain and scale; IAS then gives every pair ``cap // pairs`` samples),
-``ot_max_iter`` (1000), ``ot_tol`` (1e-4: the plan to ~1e-4 relative, plenty for a loss),
-``imn_weight`` (1.0), ``imn_width`` (16), ``gca_samples`` (2048),
-``gca_floor`` (1e-4), ``udabp_hidden`` (64).
+Every knob is a TrainConfig field, read from the run's config (no defaults of its own here);
+``ot_max_samples`` caps the samples per domain and scale (IAS gives every pair ``cap // pairs``).
 """
 
 from __future__ import annotations
@@ -46,6 +43,7 @@ from torch import nn
 from adaptlps.shared.errors import ConfigError
 from adaptlps.shared.labels import label_space
 from adaptlps.train.calibration import DomainStatistics
+from adaptlps.train.config import ADAPT_METHODS, METHODS, TrainConfig
 from adaptlps.train.ot import fsot_cost, ms_fsot_loss
 from adaptlps.train.sampling import (
     curriculum_sample,
@@ -67,8 +65,7 @@ __all__ = [
 ]
 
 INTENSITY_CHANNEL = 4
-ADAPT_METHODS = ("adaptlps", "gca", "udabp")
-NO_ADAPTER = ("source-only", "oracle")
+NO_ADAPTER = tuple(m for m in METHODS if m not in ADAPT_METHODS)  # source-only, oracle
 
 
 # --- IMN ---------------------------------------------------------------------------------------
@@ -326,10 +323,6 @@ def entropy_loss(logits: torch.Tensor, mask: torch.Tensor | None, ignore_index: 
 # --- the adapter -------------------------------------------------------------------------------
 
 
-def _cfg(cfg, name: str, default):
-    return getattr(cfg, name, default)
-
-
 def _gather(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     # (B, C, h, w) map at flat (B * h * w) indices -> (N, C).
     B, C, h, w = x.shape
@@ -345,55 +338,32 @@ class Adapter(nn.Module):
         things: thing class ids of the label space.
     """
 
-    def __init__(self, cfg, feature_channels: dict[int, int], things: Sequence[int]):
+    def __init__(self, cfg: TrainConfig, feature_channels: dict[int, int], things: Sequence[int]):
         super().__init__()
-        self.method = _cfg(cfg, "method", "adaptlps")
-        if self.method not in ADAPT_METHODS:
-            raise ConfigError(
-                f"Adapter: method must be one of {ADAPT_METHODS}, got {self.method!r}"
-            )
-        self.scales = tuple(_cfg(cfg, "ot_scales", (4, 8, 16, 32)))
-        self.scale_weights = tuple(_cfg(cfg, "ot_scale_weights", (1.0,) * len(self.scales)))
+        if cfg.method not in ADAPT_METHODS:
+            raise ConfigError(f"Adapter: method must be one of {ADAPT_METHODS}, got {cfg.method!r}")
+        self.cfg = cfg
+        self.method = cfg.method
+        self.scales = tuple(cfg.ot_scales)
+        self.scale_weights = tuple(cfg.ot_scale_weights)
         if len(self.scale_weights) != len(self.scales):
             raise ConfigError("ot_scale_weights needs one weight per entry of ot_scales")
         missing = [s for s in self.scales if s not in feature_channels]
         if missing:
             raise ConfigError(f"the model has no features at strides {missing}")
         self.things = tuple(int(t) for t in things)
-        self.use_imn = bool(_cfg(cfg, "imn", True))
-        self.ms_fsot = bool(_cfg(cfg, "ms_fsot", True))
-        self.ias = bool(_cfg(cfg, "ias", True))
-        self.ias_curriculum = bool(_cfg(cfg, "ias_curriculum", True))
-        self.ias_samples = int(_cfg(cfg, "ias_samples", 64))
-        self.semantic_only = bool(_cfg(cfg, "semantic_only", False))
-        self.ot_weight = float(_cfg(cfg, "ot_weight", 0.1))
-        self.ot_reg = float(_cfg(cfg, "ot_reg", 0.1))
-        self.ot_reg_m = float(_cfg(cfg, "ot_reg_m", 1.0))
-        self.ot_max_samples = int(_cfg(cfg, "ot_max_samples", 1024))
-        self.ot_max_iter = int(_cfg(cfg, "ot_max_iter", 1000))
-        self.ot_tol = float(_cfg(cfg, "ot_tol", 1e-4))
-        self.imn_weight = float(_cfg(cfg, "imn_weight", 1.0))
-        self.gca_weight = float(_cfg(cfg, "gca_weight", 1.0))
-        self.entropy_weight = float(_cfg(cfg, "entropy_weight", 0.1))
-        self.gca_samples = int(_cfg(cfg, "gca_samples", 2048))
-        self.gca_floor = float(_cfg(cfg, "gca_floor", 1e-4))
-        self.udabp_weight = float(_cfg(cfg, "udabp_weight", 0.1))
-        self.udabp_warmup = bool(_cfg(cfg, "udabp_warmup", True))
-        self.postprocess = {
-            "threshold": float(_cfg(cfg, "center_threshold", 0.1)),
-            "nms_kernel": int(_cfg(cfg, "nms_kernel", 5)),
-            "top_k": int(_cfg(cfg, "top_k", 100)),
-        }
-        self.imn = IntensityMappingNet(int(_cfg(cfg, "imn_width", 16))) if self.use_imn else None
+        self.imn = IntensityMappingNet(cfg.imn_width) if cfg.imn else None
         # Target batch-norm statistics (target_bn = "domain"); build_adapter sets them, since
         # they follow the model's layers.
         self.target_stats: DomainStatistics | None = None
         self._mapped = None  # (image, mask, mapped image) of the last prepare_target
         self.domain_heads = None
         if self.method == "udabp":
-            hidden = int(_cfg(cfg, "udabp_hidden", 64))
             self.domain_heads = nn.ModuleDict(
-                {str(s): _DomainClassifier(feature_channels[s], hidden) for s in self.scales}
+                {
+                    str(s): _DomainClassifier(feature_channels[s], cfg.udabp_hidden)
+                    for s in self.scales
+                }
             )
 
     # -- target input --
@@ -453,13 +423,13 @@ class Adapter(nn.Module):
         device = src_out["pre_logits"].device
         loss = torch.zeros((), device=device)
         logs: dict[str, float] = {}
-        if self.imn is not None and self.imn_weight > 0:
+        if self.imn is not None and self.cfg.imn_weight > 0:
             value = self._imn_loss(src_batch, tgt_batch)
-            loss = loss + self.imn_weight * value
+            loss = loss + self.cfg.imn_weight * value
             logs["imn"] = float(value.detach())
-        if self.method == "adaptlps" and self.ms_fsot:
+        if self.method == "adaptlps" and self.cfg.ms_fsot:
             value, parts = self._ms_fsot(src_out, tgt_out, src_batch, tgt_batch, progress)
-            loss = loss + self.ot_weight * value
+            loss = loss + self.cfg.ot_weight * value
             logs.update(parts)
         elif self.method == "gca":
             value, parts = self._gca(src_out, tgt_out, src_batch, tgt_batch)
@@ -467,7 +437,7 @@ class Adapter(nn.Module):
             logs.update(parts)
         elif self.method == "udabp":
             value, parts = self._udabp(src_out, tgt_out, src_batch, tgt_batch, progress)
-            loss = loss + self.udabp_weight * value
+            loss = loss + self.cfg.udabp_weight * value
             logs.update(parts)
         return loss, logs
 
@@ -492,7 +462,7 @@ class Adapter(nn.Module):
         # The network's own panoptic predictions (no gradient); semantic-only needs classes only.
         with torch.no_grad():
             logits = tgt_out["semantic_logits"].detach().float()
-            if self.semantic_only:
+            if self.cfg.semantic_only:
                 logits = logits.clone()
                 logits[:, 0] = -torch.inf
                 sem = torch.where(mask, logits.argmax(1), 0)
@@ -506,27 +476,29 @@ class Adapter(nn.Module):
                 self.things,
                 mask=mask,
                 xyz=xyz,
-                **self.postprocess,
+                threshold=self.cfg.center_threshold,
+                nms_kernel=self.cfg.nms_kernel,
+                top_k=self.cfg.top_k,
             )
 
     def _samples(self, sem, inst, valid, size, progress):
-        if not self.ias:
-            return random_sample(downsample_valid(valid, size), self.ot_max_samples)
+        if not self.cfg.ias:
+            return random_sample(downsample_valid(valid, size), self.cfg.ot_max_samples)
         s, i, v = downsample_labels(sem, inst, valid, size, self.things)
-        fraction = progress if self.ias_curriculum else 1.0
+        fraction = progress if self.cfg.ias_curriculum else 1.0
         return curriculum_sample(
             s,
             i,
             v,
             self.things,
             fraction,
-            self.ias_samples,
-            semantic_only=self.semantic_only,
-            max_samples=self.ot_max_samples,
+            self.cfg.ias_samples,
+            semantic_only=self.cfg.semantic_only,
+            max_samples=self.cfg.ot_max_samples,
         )
 
     def _ms_fsot(self, src_out, tgt_out, src_batch, tgt_batch, progress):
-        if self.ias:
+        if self.cfg.ias:
             tgt_sem, tgt_inst = self._target_labels(
                 tgt_out, tgt_batch["mask"], tgt_batch.get("xyz")
             )
@@ -553,16 +525,16 @@ class Adapter(nn.Module):
             src_thing.append(a.is_thing)
             tgt_thing.append(b.is_thing)
             logs[f"ot_n{s}"] = float(a.index.numel() + b.index.numel()) / 2
-        masked = self.ias  # stuff/thing constraint of IAS (paper III-B)
+        masked = self.cfg.ias  # stuff/thing constraint of IAS (paper III-B)
         result = ms_fsot_loss(
             costs,
-            self.ot_reg,
-            self.ot_reg_m,
+            self.cfg.ot_reg,
+            self.cfg.ot_reg_m,
             self.scale_weights,
             src_thing if masked else None,
             tgt_thing if masked else None,
-            max_iter=self.ot_max_iter,
-            tol=self.ot_tol,
+            max_iter=self.cfg.ot_max_iter,
+            tol=self.cfg.ot_tol,
         )
         for k, s in enumerate(self.scales):
             logs[f"ot_s{s}"] = float(result.per_scale[k])
@@ -581,20 +553,26 @@ class Adapter(nn.Module):
         logs: dict[str, float] = {}
         for s, weight in zip(self.scales, self.scale_weights, strict=True):
             fs, ft = src_out["features"][s], tgt_out["features"][s]
-            a = random_sample(self._valid_cells(src_batch["mask"], fs.shape[-2:]), self.gca_samples)
-            b = random_sample(self._valid_cells(tgt_batch["mask"], ft.shape[-2:]), self.gca_samples)
+            a = random_sample(
+                self._valid_cells(src_batch["mask"], fs.shape[-2:]), self.cfg.gca_samples
+            )
+            b = random_sample(
+                self._valid_cells(tgt_batch["mask"], ft.shape[-2:]), self.cfg.gca_samples
+            )
             if a.index.numel() < 2 or b.index.numel() < 2:
                 continue
-            value = log_euclidean_coral(_gather(fs, a.index), _gather(ft, b.index), self.gca_floor)
+            value = log_euclidean_coral(
+                _gather(fs, a.index), _gather(ft, b.index), self.cfg.gca_floor
+            )
             total = total + weight * value
             logs[f"gca_s{s}"] = float(value.detach())
         ent = entropy_loss(tgt_out["semantic_logits"], tgt_batch["mask"])
         logs["gca"] = float(total.detach())
         logs["entropy"] = float(ent.detach())
-        return self.gca_weight * total + self.entropy_weight * ent, logs
+        return self.cfg.gca_weight * total + self.cfg.entropy_weight * ent, logs
 
     def _udabp(self, src_out, tgt_out, src_batch, tgt_batch, progress):
-        lam = dann_lambda(progress) if self.udabp_warmup else 1.0
+        lam = dann_lambda(progress) if self.cfg.udabp_warmup else 1.0
         total = torch.zeros((), device=src_out["pre_logits"].device)
         correct = count = 0.0
         for s, weight in zip(self.scales, self.scale_weights, strict=True):
@@ -621,33 +599,34 @@ class Adapter(nn.Module):
         return total, logs
 
 
-def build_adapter(cfg, model: nn.Module) -> Adapter | None:
+def build_adapter(
+    cfg: TrainConfig, model: nn.Module, device: torch.device | None = None
+) -> Adapter | None:
     """The adapter of a run: None for ``source-only`` and ``oracle``.
 
     Args:
-        cfg: the TrainConfig.
+        cfg: the run's TrainConfig.
         model: the PanopticNet (its ``feature_channels`` size the domain classifier; a model
             without that attribute is probed with one small forward pass).
+        device: where the adapter goes (default: where it was built, the CPU).
 
     Returns:
-        An Adapter (move it to the model's device and optimise its parameters too), or None.
+        An Adapter (optimise its parameters with the model's), or None.
 
     Raises:
         ConfigError: an unknown method, or scales the model does not have.
     """
-    method = _cfg(cfg, "method", "source-only")
-    if method in NO_ADAPTER:
+    if cfg.method in NO_ADAPTER:
         return None
-    if method not in ADAPT_METHODS:
-        raise ConfigError(f"unknown method {method!r}; known: {NO_ADAPTER + ADAPT_METHODS}")
+    if cfg.method not in ADAPT_METHODS:
+        raise ConfigError(f"unknown method {cfg.method!r}; known: {NO_ADAPTER + ADAPT_METHODS}")
     channels = getattr(model, "feature_channels", None)
     if channels is None:
         channels = _probe_channels(model)
-    things = label_space(_cfg(cfg, "label_space", "challenge16")).things
-    adapter = Adapter(cfg, dict(channels), things)
-    if _cfg(cfg, "target_bn", "batch") == "domain":
+    adapter = Adapter(cfg, dict(channels), label_space(cfg.label_space).things)
+    if cfg.target_bn == "domain":
         adapter.target_stats = DomainStatistics(model)
-    return adapter
+    return adapter.to(device) if device is not None else adapter
 
 
 def _probe_channels(model: nn.Module) -> dict[int, int]:

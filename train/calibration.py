@@ -23,7 +23,13 @@ from torch import nn
 
 from adaptlps.shared.errors import AdaptLPSError
 
-__all__ = ["DomainStatistics", "batch_norm_layers", "recalibrate_bn"]
+__all__ = [
+    "DomainStatistics",
+    "batch_norm_layers",
+    "recalibrate_bn",
+    "running_stats_kept",
+    "target_batch_norm",
+]
 
 _BN = nn.modules.batchnorm._BatchNorm
 
@@ -238,3 +244,39 @@ class DomainStatistics(nn.Module):
             m.running_mean.copy_(getattr(self, f"mean_{k}"))
             m.running_var.copy_(getattr(self, f"var_{k}"))
         return target
+
+
+def target_batch_norm(model: nn.Module, stats: DomainStatistics | None, target_bn: str):
+    """How a target batch passes the batch norms in training (``TrainConfig.target_bn``).
+
+    ``domain``: the run's target statistics (``stats``) swapped in; ``batch``: the batch's own
+    statistics, leaving the running (source) ones as they are; ``mixed``: as a source batch.
+    """
+    if stats is not None:
+        return stats.swapped_in(model)
+    return running_stats_kept(model, target_bn == "batch")
+
+
+@contextlib.contextmanager
+def running_stats_kept(model: nn.Module, keep: bool):
+    """Batch norms normalise with the batch's statistics but keep their running ones (``keep``).
+
+    Target batches in training: their own statistics normalise them (as PDC-Lite's recalibrated
+    first layer and the aligned later ones will at evaluation), while the running statistics
+    stay the source's, so source validation sees the network it was trained as.
+    """
+    if not keep:
+        yield
+        return
+    layers = batch_norm_layers(model)
+    # momentum 0 leaves the running statistics as they are (restoring them afterwards would
+    # change tensors autograd saved); only the batch counter needs putting back.
+    saved = [(m.momentum, m.num_batches_tracked.clone()) for m in layers]
+    for m in layers:
+        m.momentum = 0.0
+    try:
+        yield
+    finally:
+        for m, (momentum, count) in zip(layers, saved, strict=True):
+            m.momentum = momentum
+            m.num_batches_tracked.copy_(count)

@@ -125,7 +125,7 @@ def _device_preset(cfg: TrainConfig, config_file, overrides) -> TrainConfig:
 )
 def eval_main(checkpoint, shards_dir, json_out, split, calibration, workers, dataset, role):
     """Evaluate CHECKPOINT on the target stores in SHARDS_DIR; print the PQ table."""
-    from adaptlps.train.loop import evaluate_checkpoint
+    from adaptlps.train.evaluate import evaluate_checkpoint
 
     try:
         result = evaluate_checkpoint(

@@ -13,6 +13,8 @@ the row cap avoid uneven borders.
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -162,6 +164,18 @@ class PanopticNet(nn.Module):
 def build_model(cfg: TrainConfig, num_classes: int) -> PanopticNet:
     """The network of a run: its model preset and the offset kind of its instance targets."""
     return PanopticNet(cfg.model, num_classes, offset_dims=3 if cfg.offsets == "metric" else 2)
+
+
+def memory_format(cfg: TrainConfig) -> torch.memory_format:
+    """The layout of the run's images and convolution weights (``cfg.channels_last``)."""
+    return torch.channels_last if cfg.channels_last else torch.contiguous_format
+
+
+def autocast(cfg: TrainConfig, device: torch.device):
+    """The run's mixed precision: bf16 autocast on CUDA with ``cfg.amp``, else a no-op context."""
+    if cfg.amp and device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
 
 
 def count_parameters(model: nn.Module) -> int:

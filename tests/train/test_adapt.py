@@ -1,5 +1,4 @@
 import copy
-import dataclasses
 import math
 
 import pytest
@@ -84,11 +83,10 @@ def test_loss_backpropagates_into_model_and_imn(method):
 
 def test_ms_fsot_alone_trains_imn_end_to_end():
     # With imn_weight = 0 (the paper's IMN) the gradient reaches IMN through MS-FSOT only.
-    cfg = dataclasses.replace(TrainConfig(method="adaptlps", model=SMALL))
+    cfg = TrainConfig(method="adaptlps", model=SMALL, imn_weight=0.0)
     torch.manual_seed(0)
     model = PanopticNet(cfg.model, CHALLENGE16.num_classes)
-    adapter = Adapter(dataclasses.replace(cfg), model.feature_channels, CHALLENGE16.things)
-    adapter.imn_weight = 0.0
+    adapter = Adapter(cfg, model.feature_channels, CHALLENGE16.things)
     loss, logs = run_step(model, adapter)
     assert "imn" not in logs and logs["ot"] > 0
     loss.backward()

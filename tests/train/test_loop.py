@@ -1,6 +1,4 @@
 import json
-import sys
-import types
 
 import numpy as np
 import pytest
@@ -8,19 +6,16 @@ import torch
 
 from adaptlps.shared.errors import ConfigError, DataError
 from adaptlps.shared.labels import CHALLENGE16
+from adaptlps.train.calibration import running_stats_kept
 from adaptlps.train.checkpoint import config_of, load_checkpoint, restore_module
 from adaptlps.train.config import ModelConfig, TrainConfig
 from adaptlps.train.data import ShardSet, collate, compute_stats, find_stores, select_stores
-from adaptlps.train.loop import (
-    _param_groups,
-    _running_stats_kept,
-    evaluate_checkpoint,
-    lr_at,
-    train,
-)
+from adaptlps.train.evaluate import evaluate_checkpoint
+from adaptlps.train.loop import train
 from adaptlps.train.losses import panoptic_loss
 from adaptlps.train.metrics import PanopticEvaluator
 from adaptlps.train.model import PanopticNet
+from adaptlps.train.optim import lr_at, param_groups
 from adaptlps.train.postprocess import panoptic_from_outputs
 
 TINY = ModelConfig(width=8, decoder_width=16, head_width=16)
@@ -202,7 +197,7 @@ def test_bad_checkpoint_files(tmp_path):
 def test_early_stopping_after_patience(shards_dir, tmp_path, monkeypatch):
     # Every evaluation scores the same: none after the first improves.
     flat = dict.fromkeys(("PQ", "SQ", "RQ", "mIoU", "PQ_dagger", "PQ_th", "PQ_st"), 0.5)
-    monkeypatch.setattr("adaptlps.train.loop.evaluate", lambda *a, **k: dict(flat))
+    monkeypatch.setattr("adaptlps.train.evaluate.evaluate", lambda *a, **k: dict(flat))
     cfg = _cfg(tmp_path / "es", epochs=6, steps_per_epoch=1, patience=2)
     result = train(cfg, shards_dir)
     assert result.stopped_early and result.epoch == 3 and result.best_epoch == 1
@@ -246,47 +241,40 @@ def test_oracle_and_raw_source_runs(shards_dir, tmp_path):
     }
 
 
-def test_adapter_and_calibration_plumbing(shards_dir, tmp_path, monkeypatch):
+def test_adapter_and_calibration_in_the_loop(shards_dir, tmp_path, monkeypatch):
+    # The real adapter (AdaptLPS: IMN + MS-FSOT) and the real PDC-Lite, observed, not replaced.
+    from adaptlps.train import adapt, evaluate
+
     calls = {"progress": [], "calibrated": []}
+    loss = adapt.Adapter.loss
 
-    class FakeAdapter(torch.nn.Module):
-        def __init__(self, cfg, model):
-            super().__init__()
-            self.shift = torch.nn.Parameter(torch.zeros(()))
-            self.weight = cfg.ot_weight
+    def observed_loss(self, src_out, tgt_out, src_batch, tgt_batch, progress):
+        calls["progress"].append(progress)
+        assert "image" in tgt_batch and set(src_out["features"]) == {4, 8, 16, 32}
+        return loss(self, src_out, tgt_out, src_batch, tgt_batch, progress=progress)
 
-        def prepare_target(self, image):
-            image = image.clone()
-            image[:, 4] = image[:, 4] + self.shift
-            return image
+    recalibrate = evaluate.recalibrate_bn
 
-        def loss(self, src_out, tgt_out, src_batch, tgt_batch, progress):
-            calls["progress"].append(progress)
-            assert "semantic" in tgt_batch and set(src_out["features"]) == {4, 8, 16, 32}
-            gap = (src_out["pre_logits"].mean() - tgt_out["pre_logits"].mean()) ** 2
-            return self.weight * gap, {"gap": gap.detach()}
+    def observed_recalibrate(model, batches, mode):
+        calls["calibrated"].append((mode, len(batches.shards)))
+        return recalibrate(model, batches, mode=mode)
 
-    def recalibrate_bn(model, batches, mode):
-        images = [b["image"] for b in batches]
-        calls["calibrated"].append((mode, sum(len(i) for i in images)))
-
-    monkeypatch.setitem(
-        sys.modules, "adaptlps.train.adapt", types.SimpleNamespace(build_adapter=FakeAdapter)
-    )
-    monkeypatch.setitem(
-        sys.modules,
-        "adaptlps.train.calibration",
-        types.SimpleNamespace(recalibrate_bn=recalibrate_bn),
-    )
-    result = train(
-        _cfg(tmp_path / "adapt", method="adaptlps", epochs=2, steps_per_epoch=2, ot_weight=10.0),
-        shards_dir,
-    )
+    monkeypatch.setattr(adapt.Adapter, "loss", observed_loss)
+    monkeypatch.setattr(evaluate, "recalibrate_bn", observed_recalibrate)
+    cfg = _cfg(tmp_path / "adapt", method="adaptlps", pdc_lite=True, imn_lr_scale=10.0)
+    result = train(cfg, shards_dir)
     assert calls["progress"] == [0.0, 0.25, 0.5, 0.75]
-    assert calls["calibrated"] == [("first", 8), ("first", 8)]  # target/train, once per evaluation
+    assert calls["calibrated"] == [("first", 8), ("first", 8)]  # target/train, per evaluation
     state = load_checkpoint(tmp_path / "adapt" / "last.pt")
-    assert state["adapter"]["shift"] != 0  # the adapter's parameters were optimised
-    assert "gap" in result.history[-1]["train"]
+    initial = adapt.build_adapter(cfg, PanopticNet(TINY, CHALLENGE16.num_classes))
+    moved = [
+        k
+        for k, v in initial.state_dict().items()
+        if v.is_floating_point() and not torch.equal(v, state["adapter"][k])
+    ]
+    assert any(k.startswith("imn.") for k in moved)  # the adapter's parameters were optimised
+    assert {"ot", "imn", "adapt"} <= set(result.history[-1]["train"])
+    assert {"ot", "imn", "ot_mass", "learned"} <= set(result.learning["adaptation"])
 
 
 def test_init_from_starts_a_fresh_run_from_a_trained_model(full_run, shards_dir, tmp_path):
@@ -312,7 +300,7 @@ def test_target_batches_leave_the_running_statistics_alone():
     counts = lambda: [m.num_batches_tracked.item() for m in model.bn_layers()]  # noqa: E731
     before, n_before = stats(), counts()
     target = torch.randn(2, 5, 16, 64) * 3 + 1
-    with _running_stats_kept(model, True):
+    with running_stats_kept(model, True):
         out = model(target)
     out["semantic_logits"].sum().backward()  # the graph is intact
     assert _same(stats(), before) and counts() == n_before
@@ -320,7 +308,7 @@ def test_target_batches_leave_the_running_statistics_alone():
     with torch.no_grad():  # the target batch was normalised with its own statistics
         again = model(target)["semantic_logits"]
     assert torch.allclose(again, out["semantic_logits"], atol=1e-5)
-    with _running_stats_kept(model, False):
+    with running_stats_kept(model, False):
         model(target)
     assert not _same(stats(), before)
 
@@ -331,7 +319,7 @@ def test_imn_gets_its_own_learning_rate():
     cfg = TrainConfig(method="adaptlps", model=TINY, imn_lr_scale=7.0)
     model = PanopticNet(TINY, CHALLENGE16.num_classes)
     adapter = build_adapter(cfg, model)
-    groups = _param_groups(cfg, model, adapter)
+    groups = param_groups(cfg, model, adapter)
     assert [g["lr_scale"] for g in groups] == [1.0, 7.0]
     assert {id(p) for p in groups[1]["params"]} == {id(p) for p in adapter.imn.parameters()}
     every = [id(p) for g in groups for p in g["params"]]
@@ -340,7 +328,7 @@ def test_imn_gets_its_own_learning_rate():
         == len(set(every))
         == len(list(model.parameters())) + len(list(adapter.parameters()))
     )
-    assert len(_param_groups(TrainConfig(model=TINY), model, None)) == 1
+    assert len(param_groups(TrainConfig(model=TINY), model, None)) == 1
 
 
 @pytest.mark.slow  # 300 training steps: about a minute on two cores

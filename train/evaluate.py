@@ -1,0 +1,323 @@
+"""Evaluation: PQ/SQ/RQ/mIoU of a network on shard stores, during a run and from a checkpoint.
+
+A network meets target scans as the run trained it to (``target_model``): with the run's
+target batch-norm statistics where it kept them (``target_bn = "domain"``), then recalibrated
+by PDC-Lite (the first batch norm) or PDC (every one) where the run asks, and through IMN
+(``adapter.prepare_target``). Source scans see the network as it is.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from adaptlps.shared.errors import ConfigError
+from adaptlps.shared.labels import LabelSpace, label_space
+from adaptlps.train.adapt import build_adapter
+from adaptlps.train.calibration import recalibrate_bn
+from adaptlps.train.checkpoint import config_of, load_checkpoint, restore_module
+from adaptlps.train.config import TrainConfig
+from adaptlps.train.data import DataStats, ShardSet, eval_loader, find_stores
+from adaptlps.train.distributed import device_of
+from adaptlps.train.metrics import PanopticEvaluator
+from adaptlps.train.model import autocast, build_model, memory_format
+from adaptlps.train.postprocess import panoptic_from_outputs, to_points
+
+CALIBRATIONS = ("none", "pdc-lite", "pdc")
+
+
+@torch.no_grad()
+def evaluate(
+    model: torch.nn.Module,
+    shards: ShardSet,
+    cfg: TrainConfig,
+    space: LabelSpace,
+    device: torch.device,
+    adapter: torch.nn.Module | None = None,
+    loader: torch.utils.data.DataLoader | None = None,
+) -> dict:
+    """PQ, SQ, RQ and IoU of a model on every scan of a ShardSet.
+
+    Scans are evaluated on every 3D point when the store keeps per-point labels (and
+    ``cfg.eval_on_points``), else on the valid pixels. Ground-truth instance ids of stuff classes
+    are set to 0 so each stuff class is one segment per scan.
+
+    Args:
+        adapter: when given, images go through ``adapter.prepare_target`` (target data).
+        loader: ``eval_loader(shards)`` to reuse (a run's persistent one); default: a new one.
+
+    Returns:
+        ``PanopticEvaluator.compute()``.
+    """
+    was_training = model.training
+    adapter_training = adapter.training if adapter is not None else False
+    model.eval()
+    if adapter is not None:
+        adapter.eval()
+    evaluator = PanopticEvaluator(
+        space.num_classes, space.ignore_index, space.things, cfg.eval_min_points, space.names
+    )
+    is_thing = space.thing_mask()
+    if loader is None:
+        loader = eval_loader(shards, cfg.eval_batch_size, cfg.workers)
+    for batch in loader:
+        b = batch["source"]
+        image = b["image"].to(device).contiguous(memory_format=memory_format(cfg))
+        if adapter is not None:
+            image = adapter.prepare_target(image)
+        with autocast(cfg, device):
+            out = model(image)
+        sem, inst = panoptic_of(out, b["mask"].to(device), cfg, space, b["xyz"].to(device))
+        sem, inst = sem.cpu().numpy(), inst.cpu().numpy()
+        preds_s, preds_i, gts_s, gts_i = [], [], [], []
+        for j in range(len(sem)):
+            if "point_row" in b:
+                ps, pi = to_points(
+                    sem[j], inst[j], b["point_row"][j].numpy(), b["point_col"][j].numpy()
+                )
+                gs, gi = b["point_semantic"][j].numpy(), b["point_instance"][j].numpy()
+            else:
+                valid = b["mask"][j].numpy()
+                ps, pi = sem[j][valid], inst[j][valid]
+                gs, gi = b["semantic"][j].numpy()[valid], b["instance"][j].numpy()[valid]
+            preds_s.append(ps)
+            preds_i.append(pi)
+            gts_s.append(gs)
+            gts_i.append(np.where(is_thing[gs], gi, 0))
+        evaluator.add(preds_s, preds_i, gts_s, gts_i)
+    model.train(was_training)
+    if adapter is not None:
+        adapter.train(adapter_training)
+    return evaluator.compute()
+
+
+def evaluate_splits(
+    model: torch.nn.Module,
+    adapter: torch.nn.Module | None,
+    val_sets: dict[str, ShardSet],
+    loaders: dict[str, torch.utils.data.DataLoader],
+    calibration_set: ShardSet | None,
+    cfg: TrainConfig,
+    space: LabelSpace,
+    device: torch.device,
+) -> dict[str, dict]:
+    """A run's evaluation at an epoch's end: each validation split, target ones as targets."""
+    results = {}
+    for name, shards in val_sets.items():
+        on_target = name == "target_val"
+        net = target_model(model, adapter, calibration_set, cfg, device) if on_target else model
+        results[name] = evaluate(
+            net,
+            shards,
+            cfg,
+            space,
+            device,
+            adapter=adapter if on_target else None,
+            loader=loaders[name],
+        )
+    return results
+
+
+def panoptic_of(
+    out: dict,
+    mask: torch.Tensor,
+    cfg: TrainConfig,
+    space: LabelSpace,
+    xyz: torch.Tensor | None = None,
+):
+    """Semantic and instance ids (B, H, W) from the network's outputs, as the run sets them.
+
+    ``xyz`` (B, 3, H, W): the pixels' points in metres, needed with metric offsets.
+    """
+    return panoptic_from_outputs(
+        out["semantic_logits"],
+        out["center"],
+        out["offset"],
+        () if cfg.semantic_only else space.things,
+        cfg.center_threshold,
+        cfg.nms_kernel,
+        cfg.top_k,
+        mask=mask,
+        ignore_index=space.ignore_index,
+        xyz=xyz,
+    )
+
+
+# --- the network as target scans meet it ------------------------------------------------------
+
+
+def target_stats(adapter):
+    """The run's target batch-norm statistics (``target_bn = "domain"``), or None."""
+    return getattr(adapter, "target_stats", None)
+
+
+def target_model(model, adapter, calibration_set, cfg: TrainConfig, device, mode="first"):
+    """The network as it meets target scans.
+
+    The run's target batch-norm statistics where it kept them, then PDC-Lite (mode ``first``)
+    or PDC (``all``) where ``calibration_set`` is given. The model itself when neither applies,
+    else a copy.
+    """
+    stats = target_stats(adapter)
+    if stats is not None:
+        model = stats.applied_to(model).eval()
+    if calibration_set is not None:
+        model = calibrated(model, adapter, calibration_set, cfg, device, mode=mode)
+    return model
+
+
+def calibrated(model, adapter, shards: ShardSet, cfg: TrainConfig, device, mode: str = "first"):
+    """A copy of the model whose batch norm is recalibrated on target scans (PDC-Lite / PDC)."""
+    out = copy.deepcopy(model)
+    recalibrate_bn(out, _PreparedBatches(shards, adapter, cfg, device), mode=mode)
+    return out.eval()
+
+
+class _PreparedBatches:
+    """Target batches as the model sees them: on the device and through IMN (in eval mode).
+
+    Re-iterable (each pass reads the store again), so PDC's one pass per layer needs no copy of
+    the whole target set in memory.
+    """
+
+    def __init__(self, shards: ShardSet, adapter, cfg: TrainConfig, device):
+        self.shards, self.adapter, self.cfg, self.device = shards, adapter, cfg, device
+
+    def __len__(self) -> int:
+        return math.ceil(len(self.shards) / self.cfg.eval_batch_size)
+
+    def __iter__(self):
+        adapter = self.adapter
+        training = adapter.training if adapter is not None else False
+        try:
+            if adapter is not None:
+                adapter.eval()
+            for batch in eval_loader(self.shards, self.cfg.eval_batch_size, self.cfg.workers):
+                b = {
+                    k: v.to(self.device)
+                    for k, v in batch["source"].items()
+                    if isinstance(v, torch.Tensor)
+                }
+                if adapter is not None:
+                    with torch.no_grad():
+                        b["image"] = adapter.prepare_target(b["image"])
+                yield b
+        finally:
+            if adapter is not None:
+                adapter.train(training)
+
+
+# --- a saved checkpoint -----------------------------------------------------------------------
+
+
+@dataclass
+class EvalModel:
+    """A checkpoint ready to evaluate: its network (recalibrated if asked), adapter and setting."""
+
+    model: torch.nn.Module
+    adapter: torch.nn.Module | None
+    cfg: TrainConfig
+    space: LabelSpace
+    stats: DataStats
+    calibration: str
+    device: torch.device
+
+
+def load_for_evaluation(
+    path: str | Path,
+    shards_dir: str | Path,
+    calibration: str = "auto",
+    role: str = "target",
+    dataset: str | None = None,
+    workers: int | None = None,
+    device: torch.device | None = None,
+) -> EvalModel:
+    """Load a checkpoint and recalibrate its batch norms on ``role``'s training stores if asked.
+
+    Args:
+        calibration: ``auto`` (as the run evaluated), ``none``, ``pdc-lite`` or ``pdc``.
+        role, dataset: which stores (see ``evaluate_checkpoint``).
+        workers: loader processes (default: the checkpoint's).
+        device: default: the checkpoint's setting.
+    """
+    state = load_checkpoint(path)
+    cfg = config_of(state, path)
+    if workers is not None:
+        cfg = dataclasses.replace(cfg, workers=workers)
+    if role not in ("target", "source"):
+        raise ConfigError(f"role must be target or source, got {role!r}")
+    if dataset:
+        cfg = dataclasses.replace(cfg, **{f"{role}_dataset": dataset})
+    device = device or device_of(cfg)
+    space = label_space(cfg.label_space)
+    if state["num_classes"] != space.num_classes:
+        raise ConfigError(
+            f"{path}: {state['num_classes']} classes but label space {space.name} "
+            f"has {space.num_classes}"
+        )
+    stats = DataStats.from_dict(state["data_stats"])
+    model = build_model(cfg, space.num_classes).to(device, memory_format=memory_format(cfg))
+    restore_module(model, state["model"], "model", path)
+    adapter = None
+    if state["adapter"] is not None:
+        adapter = build_adapter(cfg, model, device)
+        if adapter is not None:
+            restore_module(adapter, state["adapter"], "adapter", path)
+    if calibration == "auto":
+        calibration = "pdc-lite" if cfg.calibrates else "none"
+    if calibration not in CALIBRATIONS:
+        raise ConfigError(f"calibration must be auto, none, pdc-lite or pdc, got {calibration!r}")
+    cal = None
+    if calibration != "none":
+        cal = ShardSet(find_stores(cfg, shards_dir, role, "train"), stats, space, targets=False)
+    mode = "first" if calibration == "pdc-lite" else "all"
+    if role == "target":  # the run's target statistics apply to target scans only
+        model = target_model(model, adapter, cal, cfg, device, mode)
+    elif cal is not None:
+        model = calibrated(model, adapter, cal, cfg, device, mode=mode)
+    return EvalModel(model, adapter, cfg, space, stats, calibration, device)
+
+
+def evaluate_checkpoint(
+    path: str | Path,
+    shards_dir: str | Path,
+    split: str = "val",
+    calibration: str = "auto",
+    workers: int | None = None,
+    dataset: str | None = None,
+    role: str = "target",
+) -> dict:
+    """Evaluate a checkpoint on the target (or source) stores of one split.
+
+    Args:
+        path: a checkpoint written by ``train``.
+        shards_dir: folder of shard stores (<role>/<split>, and <role>/train for calibration).
+        calibration: ``auto`` (as the run evaluated), ``none``, ``pdc-lite`` (the first batch
+            norm) or ``pdc`` (every batch norm, progressively).
+        workers: loader processes (default: the checkpoint's).
+        dataset: evaluate on this dataset's stores instead of the run's (cross-domain tests).
+        role: ``target`` (the real scans projected with their own sensor) or ``source``.
+
+    Returns:
+        ``{"checkpoint", "split", "calibration", "label_space",
+        "metrics": PanopticEvaluator.compute()}``.
+    """
+    m = load_for_evaluation(path, shards_dir, calibration, role, dataset, workers)
+    stores = find_stores(m.cfg, shards_dir, role, split)
+    shards = ShardSet(stores, m.stats, m.space, with_points=m.cfg.eval_on_points, targets=False)
+    metrics = evaluate(m.model, shards, m.cfg, m.space, m.device, adapter=m.adapter)
+    return {
+        "checkpoint": str(path),
+        "split": split,
+        "role": role,
+        "dataset": stores[0].attrs.get("dataset", ""),
+        "calibration": m.calibration,
+        "label_space": m.space.name,
+        "metrics": metrics,
+    }

@@ -1,0 +1,59 @@
+"""The optimiser of a run, its parameter groups and its learning-rate schedule."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from adaptlps.train.config import TrainConfig
+
+
+def lr_at(cfg: TrainConfig, step: int, total_steps: int, steps_per_epoch: int) -> float:
+    """The learning rate of a step (a pure function of the step).
+
+    ``step`` schedule: SGD x ``lr_gamma`` at each of ``lr_milestones`` (fractions of the run);
+    Adam(W) x ``adam_epoch_decay`` per epoch. ``cosine``: half a cosine from the base lr to
+    ``lr_final`` x it over the steps after the warm-up. All with a linear warm-up over
+    ``warmup_steps``.
+    """
+    if cfg.lr_schedule == "cosine":
+        span = max(total_steps - cfg.warmup_steps, 1)
+        t = min(max(step - cfg.warmup_steps, 0) / span, 1.0)
+        factor = cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * t))
+    elif cfg.optimizer == "sgd":
+        factor = cfg.lr_gamma ** sum(step >= m * total_steps for m in cfg.lr_milestones)
+    else:
+        factor = cfg.adam_epoch_decay ** (step // steps_per_epoch)
+    if step < cfg.warmup_steps:
+        factor *= (step + 1) / cfg.warmup_steps
+    return cfg.base_lr * factor
+
+
+def param_groups(cfg: TrainConfig, model: torch.nn.Module, adapter) -> list[dict]:
+    """The parameter groups of a run, each with its ``lr_scale``: the model and adapter, and IMN.
+
+    IMN starts as the identity and must learn a large shift (nuScenes' intensities are about a
+    quarter of KITTI's), so it gets its own learning rate (``imn_lr_scale``); everything else
+    the run's.
+    """
+    imn = getattr(adapter, "imn", None) if adapter is not None else None
+    imn_params = list(imn.parameters()) if imn is not None else []
+    own = {id(p) for p in imn_params}
+    rest = list(model.parameters())
+    if adapter is not None:
+        rest += [p for p in adapter.parameters() if id(p) not in own]
+    groups = [{"params": rest, "lr_scale": 1.0}]
+    if imn_params:
+        groups.append({"params": imn_params, "lr_scale": cfg.imn_lr_scale})
+    return groups
+
+
+def make_optimizer(cfg: TrainConfig, groups: list[dict]) -> torch.optim.Optimizer:
+    """SGD with momentum, Adam or AdamW over ``groups`` (``cfg.optimizer``), at the base lr."""
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(
+            groups, lr=cfg.base_lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay
+        )
+    adam = torch.optim.Adam if cfg.optimizer == "adam" else torch.optim.AdamW
+    return adam(groups, lr=cfg.base_lr, betas=(0.9, 0.99), weight_decay=cfg.weight_decay)
