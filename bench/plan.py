@@ -23,16 +23,19 @@ Every run is evaluated on T's validation scans (and Table I's cross-domain and i
 
 from __future__ import annotations
 
-import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from adaptlps.shared.config import from_table, read_toml
 from adaptlps.shared.errors import ConfigError
+from adaptlps.train.config import ADAPT_METHODS, BASELINE_METHODS, NO_ADAPTER
 
 __all__ = ["BenchmarkConfig", "Eval", "Pair", "Plan", "Run", "load_benchmark", "make_plan"]
 
-BASELINES = ("gca", "udabp")
-ADAPTING = ("gca", "udabp", "adaptlps")
+# From the trainer's method registry, in the tables' order: GCA, UDABP, AdaptLPS.
+BASELINES = BASELINE_METHODS
+ADAPTING = ADAPT_METHODS
+COMPARED = (NO_ADAPTER[0], *ADAPTING)  # Table II's rows: source-only, then the adapting methods
 
 
 @dataclass(frozen=True)
@@ -65,17 +68,27 @@ class BenchmarkConfig:
     config_path: Path = Path("pipelines.toml")
 
 
-_SCALARS = {
-    "seeds",
-    "source_steps",
-    "adapt_steps",
-    "steps_per_epoch",
-    "ablation",
-    "ot_sizes",
-    "runs_dir",
-    "report",
-}
-_KEYS = _SCALARS | {"pairs", "main_pair", "semantic_pair", "train", "adapt", "quick"}
+@dataclass(frozen=True)
+class _BenchmarkTable:
+    """The [benchmark] table as written: pairs by name, the rest as BenchmarkConfig has them."""
+
+    pairs: tuple[str, ...] = ()
+    main_pair: str = ""  # "": the first of pairs
+    semantic_pair: str = ""  # "": no semantic-only variant
+    seeds: tuple[int, ...] = BenchmarkConfig.seeds
+    source_steps: int = BenchmarkConfig.source_steps
+    adapt_steps: int = BenchmarkConfig.adapt_steps
+    steps_per_epoch: int = BenchmarkConfig.steps_per_epoch
+    ablation: bool = BenchmarkConfig.ablation
+    ot_sizes: tuple[int, ...] = BenchmarkConfig.ot_sizes
+    runs_dir: Path = BenchmarkConfig.runs_dir
+    report: Path = BenchmarkConfig.report
+    train: dict = field(default_factory=dict)
+    adapt: dict = field(default_factory=dict)
+
+
+# BenchmarkConfig's fields that _BenchmarkTable holds as written.
+_AS_WRITTEN = ("seeds", "source_steps", "adapt_steps", "steps_per_epoch", "ablation", "ot_sizes")
 
 
 def load_benchmark(config_path: str | Path = "pipelines.toml", quick: bool = False):
@@ -87,21 +100,18 @@ def load_benchmark(config_path: str | Path = "pipelines.toml", quick: bool = Fal
         ConfigError: no [benchmark] table, unknown keys, unknown pairs, bad values.
     """
     path = Path(config_path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such file") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: not valid TOML ({err})") from None
-    table = dict(data.get("benchmark") or {})
-    if not table:
+    data = read_toml(path)
+    if not data.get("benchmark"):
         raise ConfigError(f"{path}: no [benchmark] table")
-    quick_table = dict(table.pop("quick", {}) or {})
+    raw = dict(data["benchmark"])
+    quick_raw = raw.pop("quick", {})
+    table = from_table(_BenchmarkTable, raw, where="benchmark", file=path)
+    # [benchmark.quick] changes the same keys; it is checked whether or not it is used.
+    quick_table = from_table(
+        _BenchmarkTable, quick_raw, where="benchmark.quick", file=path, base=table
+    )
     if quick:
-        table.update(quick_table)
-    unknown = sorted(set(table) - _KEYS) + sorted(f"quick.{k}" for k in set(quick_table) - _KEYS)
-    if unknown:
-        raise ConfigError(f"{path}: [benchmark] unknown key(s) {unknown}; known: {sorted(_KEYS)}")
+        table = quick_table
     pairs_table = data.get("pairs", {})
 
     def pair(name: str, key: str) -> Pair:
@@ -113,33 +123,27 @@ def load_benchmark(config_path: str | Path = "pipelines.toml", quick: bool = Fal
         entry = pairs_table[name]
         return Pair(name, entry["source"], entry["target"])
 
-    pairs = tuple(pair(n, "pairs") for n in table.get("pairs", []))
+    pairs = tuple(pair(n, "pairs") for n in table.pairs)
     if not pairs:
         raise ConfigError(f"{path}: [benchmark] pairs is empty")
-    main = pair(table.get("main_pair", pairs[0].name), "main_pair")
+    main = pair(table.main_pair or pairs[0].name, "main_pair")
     if main not in pairs:
         pairs = (main, *pairs)
-    semantic = table.get("semantic_pair", "")
+    base = path.resolve().parent
     cfg = BenchmarkConfig(
         pairs=pairs,
         main_pair=main,
-        semantic_pair=pair(semantic, "semantic_pair") if semantic else None,
-        train=dict(table.get("train", {})),
-        adapt=dict(table.get("adapt", {})),
+        semantic_pair=pair(table.semantic_pair, "semantic_pair") if table.semantic_pair else None,
+        runs_dir=base / table.runs_dir,
+        report=base / table.report,
+        train=table.train,
+        adapt=table.adapt,
         quick=quick,
         config_path=path,
-        **{k: table[k] for k in _SCALARS if k in table},
-    )
-    base = path.resolve().parent
-    cfg = replace(
-        cfg,
-        seeds=tuple(int(s) for s in cfg.seeds),
-        ot_sizes=tuple(int(n) for n in cfg.ot_sizes),
-        runs_dir=base / Path(cfg.runs_dir),
-        report=base / Path(cfg.report),
+        **{k: getattr(table, k) for k in _AS_WRITTEN},
     )
     for name in ("source_steps", "adapt_steps", "steps_per_epoch"):
-        if int(getattr(cfg, name)) < 1:
+        if getattr(cfg, name) < 1:
             raise ConfigError(f"{path}: [benchmark] {name} must be at least 1")
     if not cfg.seeds:
         raise ConfigError(f"{path}: [benchmark] seeds is empty")

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from adaptlps.bench import figures, tables
-from adaptlps.bench.plan import Plan
+from adaptlps.bench.plan import BASELINES, COMPARED, Plan
 from adaptlps.shared.errors import DataError
 from adaptlps.shared.labels import CHALLENGE16
 
@@ -152,7 +152,7 @@ def _pdc_lite_section(plan: Plan, lookup, shards_dir: Path) -> list[str]:
 def _step_times(plan: Plan, runs_dir: Path) -> dict[str, float]:
     # Mean seconds per training step (steps alone, no evaluation) per method, main pair.
     out = {}
-    for method in ("source-only", "gca", "udabp", "adaptlps"):
+    for method in COMPARED:
         per_step = []
         for run in plan.tagged("table2", plan.config.main_pair.name, method):
             recs = _records(runs_dir / run.name / "metrics.jsonl")
@@ -221,7 +221,7 @@ def _verdict(plan: Plan, lookup) -> list[str]:
     for pair, g in gaps.items():
         ours = g["adaptlps"]
         best_name, best = max(
-            ((m, g[m]) for m in ("gca", "udabp")), key=lambda x: -1e9 if math.isnan(x[1]) else x[1]
+            ((m, g[m]) for m in BASELINES), key=lambda x: -1e9 if math.isnan(x[1]) else x[1]
         )
         if math.isnan(ours) or math.isnan(best):
             open_.append(pair)
@@ -250,11 +250,11 @@ def _figures(plan: Plan, runs_dir: Path, shards_dir: Path, fig_dir: Path, lookup
     # Qualitative panels as the paper's Fig. 3, one per pair: the middle scan of the validation
     # sequence (a fixed choice, not the most flattering one).
     for pair in plan.config.pairs:
-        names = {m: f"{pair.name}/{m}/s{seed}" for m in ("source-only", "gca", "udabp", "adaptlps")}
+        names = {m: f"{pair.name}/{m}/s{seed}" for m in COMPARED}
         if not all((runs_dir / n / "best.pt").exists() for n in names.values()):
             continue
         pq = {m: tables.value(lookup(n, "target"), "PQ") for m, n in names.items()}
-        best = max(("gca", "udabp"), key=lambda m: -1.0 if math.isnan(pq[m]) else pq[m])
+        best = max(BASELINES, key=lambda m: -1.0 if math.isnan(pq[m]) else pq[m])
         ckpt = runs_dir / names["adaptlps"] / "best.pt"
         scan = target_scan(ckpt, shards_dir)  # the middle scan
         index = scan["index"]
@@ -278,7 +278,7 @@ def _figures(plan: Plan, runs_dir: Path, shards_dir: Path, fig_dir: Path, lookup
         )
         out.append(f"![qualitative {pair.name}]({path.parent.name}/{path.name})")
     main = plan.config.main_pair.name
-    methods = {m: tables.METHOD_NAMES[m] for m in ("source-only", "gca", "udabp", "adaptlps")}
+    methods = {m: tables.METHOD_NAMES[m] for m in COMPARED}
     results = {}
     for m, label in methods.items():
         metrics = lookup(f"{main}/{m}/s{seed}", "target")

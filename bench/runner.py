@@ -151,7 +151,8 @@ class Runner:
     def preprocess(self) -> None:
         """Virtual, target and source shards of every pair (the stage cache makes reruns free)."""
         from adaptlps.preprocess.config import load_config
-        from adaptlps.preprocess.runner import Pipeline, make_executor
+        from adaptlps.preprocess.executor import make_executor
+        from adaptlps.preprocess.runner import Pipeline
 
         cfg = load_config(self.plan.config.config_path)
         for pair_cfg, uncorrected in self.plan.preprocessing():

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adaptlps.bench.plan import Plan
+from adaptlps.bench.plan import ADAPTING, Plan
 from adaptlps.shared.labels import SEM13
 
 __all__ = [
@@ -172,8 +172,7 @@ def gap_summary(plan: Plan, lookup: Lookup) -> dict[str, dict[str, float]]:
         base = _mean_pq(lookup, _seeds(plan, pair.name, "source-only"))
         top = _mean_pq(lookup, _oracle_runs(plan, pair.target))
         out[pair.name] = {
-            m: gap_closed(_mean_pq(lookup, _seeds(plan, pair.name, m)), base, top)
-            for m in ("gca", "udabp", "adaptlps")
+            m: gap_closed(_mean_pq(lookup, _seeds(plan, pair.name, m)), base, top) for m in ADAPTING
         }
     return out
 

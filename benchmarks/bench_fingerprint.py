@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from adaptlps.preprocess.datasets import open_reader
-from adaptlps.preprocess.stages import common
+from adaptlps.preprocess.stages import scans
 
 
 def _token(*parts) -> str:
@@ -81,8 +81,8 @@ def main() -> None:
 
         t0 = time.perf_counter()
         for s in names[: args.walk_scenes]:
-            common._walk_files.cache_clear()  # each scene walked, as the runner did
-            common.fingerprint_files(str(root), s)
+            scans._walk_files.cache_clear()  # each scene walked, as the runner did
+            scans.fingerprint_files(str(root), s)
         walk = (time.perf_counter() - t0) / args.walk_scenes
         print(f"walk (former): {walk * 1e3:8.1f} ms per scene "
               f"({walk / n_files * 1e6:.2f} us per file under the root)")  # fmt: skip
@@ -96,7 +96,7 @@ def main() -> None:
             reader = open_reader("nuscenes", root, s, labels=False)
             files = reader.input_files()
             n_listed += len(files)
-            common.fingerprint_files(str(root), s, files)
+            scans.fingerprint_files(str(root), s, files)
         exact = (time.perf_counter() - t0) / len(names)
         per = n_listed / len(names)
         print(f"exact (new):   {exact * 1e3:8.1f} ms per scene ({per:.0f} files each; reader "

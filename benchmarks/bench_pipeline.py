@@ -56,7 +56,7 @@ default_pair = "kitti-to-nuscenes"
 cache_dir = "{out / "cache"}"
 shards_dir = "{out / "shards"}"
 workers = {workers}
-chunk_scans = {chunk}
+part_scans = {chunk}
 [datasets.kitti]
 format = "semantickitti"
 root = "{root / "kitti"}"
@@ -106,7 +106,8 @@ def ensure_data(root: Path, frames: int, target_frames: int) -> None:
 
 def throughput(args) -> dict:
     from adaptlps.preprocess.config import load_config
-    from adaptlps.preprocess.runner import Pipeline, make_executor
+    from adaptlps.preprocess.executor import make_executor
+    from adaptlps.preprocess.runner import Pipeline
 
     root = REPO / "data" / "bench"
     ensure_data(root, args.frames, args.target_frames)
@@ -144,14 +145,14 @@ def throughput(args) -> dict:
 
 def stage_cpu(cfg, n_virtual: int) -> dict:
     """Each stage once more, serially in this process, from its inputs: CPU ms per scan."""
-    from adaptlps.preprocess.runner import Pipeline, target_of
+    from adaptlps.preprocess.runner import Pipeline, virtual_sensor
     from adaptlps.preprocess.stages import aggregate, intensity, mesh, poses, raycast, shards
 
     p = Pipeline(cfg.with_run(workers=1), progress=False)
     pair = cfg.pair()
     src_jobs = [j for js in p.jobs(cfg.dataset(pair.source), pair.stages).values() for j in js]
     tgt_jobs = [j for js in p.jobs(cfg.dataset(pair.target), pair.stages).values() for j in js]
-    target = target_of(p, pair)
+    target = virtual_sensor(p, pair)
     vjobs = [j.with_target(target) for j in src_jobs]
     out = {}
 

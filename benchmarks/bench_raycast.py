@@ -41,9 +41,9 @@ def main() -> None:
     args = ap.parse_args()
 
     from adaptlps.preprocess.config import load_config
-    from adaptlps.preprocess.runner import Pipeline, target_of
+    from adaptlps.preprocess.runner import Pipeline, virtual_sensor
     from adaptlps.preprocess.stages import aggregate, mesh, poses, raycast
-    from adaptlps.preprocess.stages.common import ChunkReader
+    from adaptlps.preprocess.stages.parts import PartReader
     from adaptlps.shared.store import open_store
 
     root = REPO / "data" / "bench"
@@ -56,7 +56,7 @@ def main() -> None:
         job = p.jobs(cfg.dataset(pair.source), pair.stages)["train"][0]
         for fn in (poses.run_pose, aggregate.run_map, mesh.run_mesh):
             fn(job)
-        target = target_of(p, pair)
+        target = virtual_sensor(p, pair)
         vjob = job.with_target(target)
         sensor = target.sensor
         static_map = aggregate.StaticMap(open_store(aggregate.map_spec(job).path))
@@ -106,7 +106,7 @@ def main() -> None:
                 r["bvh_s"] = min(r.get("bvh_s", np.inf), t2 - t1)
                 scenes[backend] = scene
         n_rays = len(ray_sets) * len(dirs0)
-        meshes = ChunkReader(open_store(mesh.mesh_spec(job).path))
+        meshes = PartReader(open_store(mesh.mesh_spec(job).path))
         sem = np.concatenate([t.semantic for t in tiles])
         inst = np.concatenate([t.instance for t in tiles])
         inten = np.concatenate([t.intensity for t in tiles])

@@ -16,7 +16,6 @@ its upstream stages' keys), changing a parameter recomputes exactly the stages d
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os
@@ -27,31 +26,15 @@ from pathlib import Path
 
 import zarr
 
-from adaptlps.shared.store import (
-    TMP_MARK,
-    atomic_store,
-    open_store,
-    read_attrs,
-    to_jsonable,
-)
+from adaptlps.shared.jsonio import to_jsonable
+from adaptlps.shared.store import TMP_MARK, atomic_store, open_store, read_attrs
 
 KEY_ATTR = "key"
 
 
-def plain(value):
-    """Dataclasses (at any depth) as dicts, so a value can be written as JSON."""
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, dict):
-        return {str(k): plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [plain(v) for v in value]
-    return value
-
-
 def canonical(value) -> str:
-    """Canonical JSON of a value (sorted keys, no whitespace), for hashing."""
-    return json.dumps(to_jsonable(plain(value)), sort_keys=True, separators=(",", ":"))
+    """Canonical JSON of a value (sorted keys, no whitespace; dataclasses as dicts), for hashing."""
+    return json.dumps(to_jsonable(value), sort_keys=True, separators=(",", ":"))
 
 
 def stage_key(stage: str, version: int, parameters, inputs: Mapping[str, str]) -> str:
@@ -150,7 +133,7 @@ def cached_stage(
 
 
 def remove_parts(folder: Path) -> None:
-    """Delete a folder of chunk outputs once they are merged into the stage's group."""
+    """Delete a folder of part stores once they are merged into the stage's group."""
     shutil.rmtree(folder, ignore_errors=True)
 
 
@@ -162,7 +145,7 @@ def clean(
     Args:
         cache_dir: the cache root.
         datasets: only these datasets' folders (None: all).
-        temporaries_only: only leftovers of killed runs (``*.tmp-*``) and chunk parts.
+        temporaries_only: only leftovers of killed runs (``*.tmp-*``) and part stores.
 
     Returns:
         The paths deleted.

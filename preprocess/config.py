@@ -4,7 +4,7 @@
 target pairs and the parameters of each stage::
 
     default_pair = "kitti-to-nuscenes"
-    [run]           cache_dir, shards_dir, workers, chunk_scans
+    [run]           cache_dir, shards_dir, workers, part_scans
     [datasets.NAME] format, root, sensor, split = {train = [...], val = [...]}, options = {...},
                     ground_truth (synthetic worlds), label_space
     [sensors.NAME]  a custom sensor (see adaptlps.shared.sensors.sensor_from_table)
@@ -12,23 +12,29 @@ target pairs and the parameters of each stage::
     [pose] [map] [mesh] [raycast] [intensity] [shards]   stage parameters
 
 Unknown keys, wrong types and settings that contradict each other raise ConfigError naming the
-table and the key. Relative paths are relative to the TOML file's folder.
+file, the table and the key (tables are read by ``adaptlps.shared.config.from_table``). Relative
+paths are relative to the TOML file's folder. Renamed keys still work under their old names, with
+a warning: ``[run] chunk_scans`` is ``part_scans``, ``[pose] target_height_m`` is
+``corrected_height_m``.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import tomllib
+import warnings
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
+from adaptlps.preprocess.datasets import READERS
+from adaptlps.shared import labels
+from adaptlps.shared.config import check_keys, from_table, read_toml
 from adaptlps.shared.errors import ConfigError
 from adaptlps.shared.sensors import SensorModel, load_sensor
 
-FORMATS = ("semantickitti", "nuscenes", "pandaset")
-LABEL_SPACES = ("challenge16", "sem13")
+# Derived from their registries: a new reader or label space is one line there, not here.
+FORMATS = tuple(READERS)
+LABEL_SPACES = tuple(labels.LABEL_SPACES)
 
 
 def _positive(table: str, **values: float) -> None:
@@ -42,12 +48,27 @@ def _choice(table: str, name: str, value: str, choices: tuple[str, ...]) -> None
         raise ConfigError(f"[{table}] {name} must be one of {list(choices)}, got {value!r}")
 
 
+def _renamed_attribute(cls, old: str, new: str) -> None:
+    # Code that still reads the old attribute name keeps working while it is being updated.
+    def getter(self):
+        warnings.warn(
+            f"{cls.__name__}.{old} is deprecated; use {cls.__name__}.{new}",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return getattr(self, new)
+
+    setattr(cls, old, property(getter, doc=f"Deprecated name of ``{new}``."))
+
+
 @dataclass(frozen=True)
 class PoseConfig:
     """Pose correction (paper III-A.1): RANSAC road plane, level the sensor, fixed height.
 
     Attributes:
-        target_height_m: height of the corrected sensor above the road plane.
+        corrected_height_m: height of the corrected sensor above the road plane (the canonical
+            frame every corrected scan is expressed in). Formerly ``target_height_m``, a name
+            that clashed with ``[raycast] target_height_m``, the virtual sensor's mount height.
         max_normal_angle_deg: largest angle between the plane normal and the sensor's +Z.
         distance_threshold_m: RANSAC inlier distance.
         refine_threshold_m: inlier distance of the final least-squares refits (tighter, so
@@ -68,7 +89,11 @@ class PoseConfig:
         seed: RANSAC seed; scan ``frame`` uses ``seed + frame``.
     """
 
-    target_height_m: float = 1.75
+    DEPRECATED_KEYS: ClassVar[dict[str, str]] = {"target_height_m": "corrected_height_m"}
+
+    # Serialised under its old name, so that pose cache keys (and every key downstream) and the
+    # stores' parameters attrs stay as they were: existing caches stay valid.
+    corrected_height_m: float = field(default=1.75, metadata={"json_name": "target_height_m"})
     max_normal_angle_deg: float = 10.0
     distance_threshold_m: float = 0.1
     refine_threshold_m: float = 0.04
@@ -87,7 +112,7 @@ class PoseConfig:
     def __post_init__(self):
         _positive(
             "pose",
-            target_height_m=self.target_height_m,
+            corrected_height_m=self.corrected_height_m,
             max_normal_angle_deg=self.max_normal_angle_deg,
             distance_threshold_m=self.distance_threshold_m,
             refine_threshold_m=self.refine_threshold_m,
@@ -196,8 +221,9 @@ class RaycastConfig:
     Attributes:
         backend: "open3d" (RaycastingScene, Embree inside) or "embreex"; same results.
         surfel_shape: "square" (two triangles) or "triangle" (one: half the scene build).
-        target_height_m: "estimated" (from the target dataset's pose stage), "sensor" (the
-            sensor's nominal mounting height) or a number of metres.
+        target_height_m: the virtual sensor's mounting height above the road: "estimated" (from
+            the target dataset's pose stage), "sensor" (the sensor's nominal mounting height) or
+            a number of metres. Not ``[pose] corrected_height_m``, the corrected frame's height.
         target_tilt: "estimated" (median road normal of the target dataset), "sensor" (the
             sensor's roll_deg/pitch_deg) or "level".
         surfel_scale: a surfel's half-size is ``surfel_scale`` times the local spacing of the
@@ -313,16 +339,23 @@ class RunConfig:
         cache_dir: stage outputs, ``cache/<dataset>/<sequence>/<stage>.zarr``.
         shards_dir: shard stores.
         workers: processes of the local pool (1: run in this process).
-        chunk_scans: scans per task of the per-scan stages (mesh, raycast, intensity).
+        part_scans: scans per part, the task of the per-scan stages (mesh, raycast, intensity).
+            Formerly ``chunk_scans`` ("chunk" is a zarr chunk: ``[shards] scans_per_chunk``).
     """
+
+    DEPRECATED_KEYS: ClassVar[dict[str, str]] = {"chunk_scans": "part_scans"}
 
     cache_dir: Path = Path("cache")
     shards_dir: Path = Path("shards")
     workers: int = 2
-    chunk_scans: int = 25
+    part_scans: int = 25
 
     def __post_init__(self):
-        _positive("run", workers=self.workers, chunk_scans=self.chunk_scans)
+        _positive("run", workers=self.workers, part_scans=self.part_scans)
+
+
+_renamed_attribute(PoseConfig, "target_height_m", "corrected_height_m")
+_renamed_attribute(RunConfig, "chunk_scans", "part_scans")
 
 
 @dataclass(frozen=True)
@@ -331,7 +364,7 @@ class DatasetConfig:
 
     Attributes:
         name: the entry's name (``[datasets.NAME]``), used in cache and shard paths.
-        format: reader format ("semantickitti", "nuscenes", "pandaset").
+        format: reader format (a key of ``adaptlps.preprocess.datasets.READERS``).
         root: dataset root folder.
         sensor: its sensor model.
         splits: split name -> sequence names (a tuple), or a string: "all", "last" (the last
@@ -341,7 +374,7 @@ class DatasetConfig:
             (``adaptlps.preprocess.datasets.resolve_splits``).
         options: extra keyword arguments of the reader.
         ground_truth: the synthetic world's ground-truth store, if any.
-        label_space: "challenge16" or "sem13".
+        label_space: a label space of ``adaptlps.shared.labels.LABEL_SPACES``.
     """
 
     name: str
@@ -379,15 +412,8 @@ class StageConfigs:
     shards: ShardsConfig = field(default_factory=ShardsConfig)
 
 
-STAGE_TABLES = {f.name: f.type for f in fields(StageConfigs)}
-_STAGE_CLASSES = {
-    "pose": PoseConfig,
-    "map": MapConfig,
-    "mesh": MeshConfig,
-    "raycast": RaycastConfig,
-    "intensity": IntensityConfig,
-    "shards": ShardsConfig,
-}
+# Stage table name -> its config class ([pose] -> PoseConfig, ...), from StageConfigs' fields.
+STAGE_TABLES = {f.name: type(f.default_factory()) for f in fields(StageConfigs)}
 
 
 @dataclass(frozen=True)
@@ -400,7 +426,7 @@ class PipelineConfig:
         datasets: by name.
         pairs: by name.
         stages: the default stage parameters.
-        default_pair: the pair ``run``/``virtual-scans`` use without arguments.
+        default_pair: the pair ``virtual-scans`` uses without arguments.
         sensors: custom sensor tables by name.
     """
 
@@ -456,51 +482,11 @@ def _make_pair(name: str, source: str, target: str, stages: StageConfigs) -> Pai
 # --- reading -------------------------------------------------------------------------------------
 
 
-def _build(cls, table: dict, where: str, base=None):
-    """A dataclass from a TOML table: unknown keys and wrong types -> ConfigError."""
-    known = {f.name: f for f in fields(cls)}
-    unknown = sorted(set(table) - set(known))
-    if unknown:
-        raise ConfigError(f"[{where}] unknown key(s) {unknown}; known: {sorted(known)}")
-    values = {}
-    defaults = base if base is not None else cls()
-    for key, value in table.items():
-        current = getattr(defaults, key)
-        values[key] = _coerce(where, key, value, current, known[key])
-    try:
-        return replace(defaults, **values)
-    except TypeError as e:
-        raise ConfigError(f"[{where}] {e}") from None
-
-
-def _coerce(where: str, key: str, value, current, f: dataclasses.Field):
-    # Field types are strings here (``from __future__ import annotations``): match on the text.
-    kinds = {t.strip() for t in str(f.type).split("|")}
-    if isinstance(value, bool):
-        if "bool" not in kinds:
-            raise ConfigError(f"[{where}] {key} must not be true/false")
-        return value
-    if "Path" in kinds and isinstance(value, str):
-        return Path(value)
-    if "int" in kinds and isinstance(value, int):
-        return value
-    if "float" in kinds and isinstance(value, int | float):
-        return float(value)
-    if "str" in kinds and isinstance(value, str):
-        return value
-    wanted = " or ".join(sorted(kinds - {"None"}))
-    raise ConfigError(f"[{where}] {key} must be {wanted}, got {value!r}")
-
-
-def _stage_configs(tables: dict, where: str, base: StageConfigs) -> StageConfigs:
-    changes = {}
-    for name, cls in _STAGE_CLASSES.items():
-        if name in tables:
-            if not isinstance(tables[name], dict):
-                raise ConfigError(f"[{where}{name}] must be a table")
-            changes[name] = _build(cls, tables[name], f"{where}{name}", getattr(base, name))
-    stages = replace(base, **changes)
-    _check_stages(stages, where)
+def _stage_configs(tables: dict, where: str, base: StageConfigs, file) -> StageConfigs:
+    # The stage tables of the top level (where "") or of a pair (where "pairs.NAME").
+    present = {name: tables[name] for name in STAGE_TABLES if name in tables}
+    stages = from_table(StageConfigs, present, where=where, file=file, base=base)
+    _check_stages(stages, f"{where}." if where else "")
     return stages
 
 
@@ -519,9 +505,9 @@ def _check_stages(stages: StageConfigs, where: str) -> None:
 
 
 # [benchmark] belongs to adaptlps.bench (make benchmark), which checks it itself.
-_TOP_KEYS = {"default_pair", "run", "datasets", "sensors", "pairs", "benchmark", *_STAGE_CLASSES}
+_TOP_KEYS = {"default_pair", "run", "datasets", "sensors", "pairs", "benchmark", *STAGE_TABLES}
 _DATASET_KEYS = {"format", "root", "sensor", "split", "options", "ground_truth", "label_space"}
-_PAIR_KEYS = {"source", "target", *_STAGE_CLASSES}
+_PAIR_KEYS = {"source", "target", *STAGE_TABLES}
 
 
 def load_config(path: str | Path | None = None) -> PipelineConfig:
@@ -535,11 +521,7 @@ def load_config(path: str | Path | None = None) -> PipelineConfig:
         ConfigError: a missing or invalid file, unknown keys, wrong types, contradictions.
     """
     path = _find_config(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML ({e})") from None
-    return parse_config(data, path)
+    return parse_config(read_toml(path), path)
 
 
 def _find_config(path: str | Path | None) -> Path:
@@ -558,13 +540,27 @@ def _find_config(path: str | Path | None) -> Path:
 
 
 def parse_config(data: dict, path: Path | None = None) -> PipelineConfig:
-    """Build the configuration from parsed TOML (``path`` anchors relative paths)."""
+    """Build the configuration from parsed TOML (``path`` anchors relative paths).
+
+    Raises:
+        ConfigError: one line naming the file (when ``path`` is given), the table and the key.
+    """
+    try:
+        return _parse(data, path)
+    except ConfigError as err:
+        text = str(err)
+        if path is not None and not text.startswith(f"{path}:"):
+            raise ConfigError(f"{path}: {text}") from None
+        raise
+
+
+def _parse(data: dict, path: Path | None) -> PipelineConfig:
     base_dir = path.resolve().parent if path is not None else Path.cwd()
     unknown = sorted(set(data) - _TOP_KEYS)
     if unknown:
         raise ConfigError(f"{path or 'config'}: unknown top-level key(s) {unknown}")
 
-    run = _build(RunConfig, data.get("run", {}), "run")
+    run = from_table(RunConfig, data.get("run", {}), where="run", file=path)
     run = replace(
         run,
         cache_dir=_anchor(base_dir, run.cache_dir),
@@ -580,14 +576,14 @@ def parse_config(data: dict, path: Path | None = None) -> PipelineConfig:
         name: _dataset(name, table, sensors, base_dir)
         for name, table in data.get("datasets", {}).items()
     }
-    stages = _stage_configs(data, "", StageConfigs())
+    stages = _stage_configs(data, "", StageConfigs(), path)
 
     pairs = {}
     for name, table in data.get("pairs", {}).items():
         where = f"pairs.{name}"
-        unknown = sorted(set(table) - _PAIR_KEYS)
-        if unknown:
-            raise ConfigError(f"[{where}] unknown key(s) {unknown}; known: {sorted(_PAIR_KEYS)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"[{where}] must be a table")
+        check_keys(table, _PAIR_KEYS, where=where)
         for key in ("source", "target"):
             if key not in table:
                 raise ConfigError(f"[{where}] needs {key!r}")
@@ -595,7 +591,7 @@ def parse_config(data: dict, path: Path | None = None) -> PipelineConfig:
                 raise ConfigError(
                     f"[{where}] {key} {table[key]!r} is not a dataset; known: {sorted(datasets)}"
                 )
-        pair_stages = _stage_configs(table, f"{where}.", stages)
+        pair_stages = _stage_configs(table, where, stages, path)
         pairs[name] = _make_pair(name, table["source"], table["target"], pair_stages)
 
     default_pair = data.get("default_pair")
@@ -612,9 +608,7 @@ def _dataset(name: str, table: dict, sensors: dict, base_dir: Path) -> DatasetCo
     where = f"datasets.{name}"
     if not isinstance(table, dict):
         raise ConfigError(f"[{where}] must be a table")
-    unknown = sorted(set(table) - _DATASET_KEYS)
-    if unknown:
-        raise ConfigError(f"[{where}] unknown key(s) {unknown}; known: {sorted(_DATASET_KEYS)}")
+    check_keys(table, _DATASET_KEYS, where=where)
     for key in ("format", "root", "sensor"):
         if key not in table:
             raise ConfigError(f"[{where}] needs {key!r}")

@@ -418,9 +418,10 @@ def evaluate_pair(
         top-level metrics are those of ``kind``), "return_model": whether virtual scans had
         the target's return model}.
     """
-    from adaptlps.preprocess.stages.common import ChunkReader, open_sequence, read_scan
     from adaptlps.preprocess.stages.intensity import intensity_of, intensity_spec
+    from adaptlps.preprocess.stages.parts import PartReader
     from adaptlps.preprocess.stages.raycast import raycast_spec, virtual_scan_of
+    from adaptlps.preprocess.stages.scans import open_sequence, read_scan
 
     cfg = pipeline.config
     src = cfg.dataset(pair.source)
@@ -428,9 +429,9 @@ def evaluate_pair(
     sensor = cfg.dataset(pair.target).sensor
     name = sensor_name or sensor.name
     gt = ground_truth_store(src.root, src.ground_truth)
-    from adaptlps.preprocess.runner import target_of
+    from adaptlps.preprocess.runner import virtual_sensor
 
-    target = target_of(pipeline, pair)
+    target = virtual_sensor(pipeline, pair)
     classes = expressible_classes(src.format, src.label_space)
     acc_v, acc_n = FidelityAccumulator(classes=classes), FidelityAccumulator(classes=classes)
     acc_vc, acc_nc = FidelityAccumulator(classes=classes), FidelityAccumulator(classes=classes)
@@ -444,8 +445,8 @@ def evaluate_pair(
     for jobs in pipeline.jobs(src, pair.stages).values():
         for job in jobs:
             job = job.with_target(target)
-            rg = ChunkReader(open_store(raycast_spec(job).path))
-            ig = ChunkReader(open_store(intensity_spec(job).path))
+            rg = PartReader(open_store(raycast_spec(job).path))
+            ig = PartReader(open_store(intensity_spec(job).path))
             reader = open_sequence(src, job.sequence)
             seq_index = list(gt.attrs["sequences"]).index(job.sequence)
             picks = range(job.n_scans)

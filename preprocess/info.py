@@ -9,7 +9,6 @@ only the number of occupied rows of the Pandar64 table under nearest-beam projec
 
 from __future__ import annotations
 
-import json
 import sys
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -25,7 +24,8 @@ from adaptlps.shared.estimation import (
     count_beams,
     fit_road_plane,
 )
-from adaptlps.shared.labels import label_space
+from adaptlps.shared.jsonio import json_option, to_stdout, write_json
+from adaptlps.shared.labels import LABEL_SPACES, label_space
 from adaptlps.shared.sensors import preset
 
 _NOTES = {
@@ -207,17 +207,17 @@ def _columns(header: list[str], rows: list[list[str]]) -> list[str]:
 @click.command("info")
 @click.option("--format", "fmt", type=click.Choice(sorted(READERS)), required=True)
 @click.argument("root", type=click.Path(file_okay=False, path_type=str))
-@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+@json_option("Write the summary as JSON to PATH ('-' or no PATH: stdout, instead of the table).")
 @click.option("--sequence", "sequences", multiple=True, help="Only this sequence (repeatable).")
 @click.option("--split", default="all", show_default=True, help="Split whose sequences to show.")
 @click.option("--max-scans", type=click.IntRange(min=1), default=None, help="Read at most N scans.")
 @click.option(
     "--label-space",
-    type=click.Choice(["challenge16", "sem13"]),
+    type=click.Choice(sorted(LABEL_SPACES)),
     default="challenge16",
     show_default=True,
 )
-def info(fmt, root, as_json, sequences, split, max_scans, label_space):
+def info(fmt, root, json_path, sequences, split, max_scans, label_space):
     """Summarise a dataset: scans, points, classes, instances, mounting height, tilt, beams."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -230,7 +230,7 @@ def info(fmt, root, as_json, sequences, split, max_scans, label_space):
             sys.exit(1)
     for message in dict.fromkeys(str(w.message) for w in caught):
         click.echo(f"warning: {message}", err=True)
-    if as_json:
+    if json_path:
         doc = {
             "format": fmt,
             "root": str(root),
@@ -238,6 +238,10 @@ def info(fmt, root, as_json, sequences, split, max_scans, label_space):
             "note": _NOTES.get(fmt),
             "sequences": [asdict(s) for s in infos],
         }
-        click.echo(json.dumps(doc, indent=2))
-    else:
+        try:
+            write_json(json_path, doc)
+        except AdaptLPSError as e:
+            click.echo(f"error: {e}", err=True)
+            sys.exit(1)
+    if not to_stdout(json_path):  # stdout carries the JSON alone
         click.echo(render_table(fmt, str(root), label_space, infos))

@@ -1,19 +1,35 @@
 """The pipeline's commands of ``adaptlps-preprocess``.
 
-virtual-scans, shards, run, preview, fidelity, clean-cache. Every one reads ``pipelines.toml``
-(``--config``); errors of the project's own types print as one line and exit with status 1.
+virtual-scans, shards, preview, fidelity, clean-cache (and ``run NAME``, a hidden deprecated
+alias of ``virtual-scans --pair NAME``). Every one reads ``pipelines.toml`` (``--config``); its
+warnings (deprecated keys) print as ``warning: ...`` lines on stderr, and errors of the project's
+own types as one line, exiting with status 1. ``--json PATH`` (``-``: stdout) follows the
+convention of ``adaptlps.shared.jsonio``.
 """
 
 from __future__ import annotations
 
 import functools
-import json
 import time
+import warnings
 from pathlib import Path
 
 import click
 
 from adaptlps.shared.errors import AdaptLPSError
+from adaptlps.shared.jsonio import json_option, to_stdout, write_json
+
+
+def load_config_reporting(config_path):
+    """``load_config``, its warnings (deprecated keys) echoed to stderr as ``warning:`` lines."""
+    from adaptlps.preprocess.config import load_config
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        cfg = load_config(config_path)
+    for message in dict.fromkeys(str(w.message) for w in caught):
+        click.echo(f"warning: {message}", err=True)
+    return cfg
 
 
 def _common(f):
@@ -52,10 +68,8 @@ def _common(f):
     @click.option("--no-progress", is_flag=True, help="No progress bars.")
     @functools.wraps(f)
     def wrapper(config_path, workers, scheduler, cache_dir, shards_dir, no_progress, **kwargs):
-        from adaptlps.preprocess.config import load_config
-
         try:
-            cfg = load_config(config_path)
+            cfg = load_config_reporting(config_path)
             changes = {}
             if workers is not None:
                 changes["workers"] = workers
@@ -73,7 +87,8 @@ def _common(f):
 
 
 def _pipeline(cfg, scheduler, progress):
-    from adaptlps.preprocess.runner import Pipeline, make_executor
+    from adaptlps.preprocess.executor import make_executor
+    from adaptlps.preprocess.runner import Pipeline
 
     ctx = make_executor(cfg.run.workers, scheduler)
     return ctx, lambda ex: Pipeline(cfg, ex, progress)
@@ -122,11 +137,11 @@ def virtual_scans_cmd(cfg, scheduler, progress, src, tgt, pair_name):
     click.echo(f"{pair.source} -> {pair.target}: " + _summary(report, time.perf_counter() - t))
 
 
-@click.command("run")
+@click.command("run", hidden=True, deprecated="Use 'virtual-scans --pair NAME'.")
 @click.argument("name", required=False)
 @_common
 def run_cmd(cfg, scheduler, progress, name):
-    """Run the pair NAME of pipelines.toml (default: default_pair) end to end."""
+    """Deprecated alias of ``virtual-scans --pair NAME`` (default: default_pair)."""
     pair = cfg.pair(name)
     ctx, make = _pipeline(cfg, scheduler, progress)
     t = time.perf_counter()
@@ -198,12 +213,8 @@ def preview_cmd(cfg, scheduler, progress, src, tgt, pair_name, sequence, frames,
 @click.option(
     "--max-scans", type=click.IntRange(min=1), default=None, help="At most N scans per sequence."
 )
-@click.option(
-    "--json",
-    "json_path",
-    type=click.Path(dir_okay=False),
-    default=None,
-    help="Also write the metrics as JSON.",
+@json_option(
+    "Also write the metrics as JSON to PATH ('-' or no PATH: stdout, instead of the tables)."
 )
 @_common
 def fidelity_cmd(cfg, scheduler, progress, src, tgt, pair_name, kind, max_scans, json_path):
@@ -214,6 +225,11 @@ def fidelity_cmd(cfg, scheduler, progress, src, tgt, pair_name, kind, max_scans,
     ctx, make = _pipeline(cfg, scheduler, progress)
     with ctx as ex:
         result = fidelity.evaluate_pair(make(ex), pair, kind, max_scans)
+    if json_path:
+        # strict=False: NaN stays NaN, as the report (adaptlps.bench.report) reads it.
+        write_json(json_path, result, strict=False)
+    if to_stdout(json_path):  # stdout carries the JSON alone
+        return
     click.echo(
         f"{pair.source} -> {pair.target} against the {kind} {result['gt_sensor']} scans "
         f"({result['virtual']['scans']} scans):"
@@ -230,8 +246,6 @@ def fidelity_cmd(cfg, scheduler, progress, src, tgt, pair_name, kind, max_scans,
             {"virtual": result["virtual_common"], "naive": result["naive_common"]}
         )
     )
-    if json_path:
-        Path(json_path).write_text(json.dumps(result, indent=2, default=float) + "\n")
 
 
 @click.command("clean-cache")
@@ -239,17 +253,16 @@ def fidelity_cmd(cfg, scheduler, progress, src, tgt, pair_name, kind, max_scans,
     "--dataset", "datasets", multiple=True, help="Only this dataset's outputs (repeatable)."
 )
 @click.option(
-    "--temporaries", is_flag=True, help="Only leftovers of killed runs and unmerged chunk parts."
+    "--temporaries", is_flag=True, help="Only leftovers of killed runs and unmerged parts."
 )
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None)
 @click.option("--cache-dir", type=click.Path(file_okay=False), default=None)
 def clean_cache_cmd(datasets, temporaries, config_path, cache_dir):
     """Delete cached stage outputs (all, a dataset's, or only leftovers of killed runs)."""
     from adaptlps.preprocess.cache import clean
-    from adaptlps.preprocess.config import load_config
 
     try:
-        root = Path(cache_dir) if cache_dir else load_config(config_path).run.cache_dir
+        root = Path(cache_dir) if cache_dir else load_config_reporting(config_path).run.cache_dir
     except AdaptLPSError as e:
         raise click.ClickException(str(e)) from None
     removed = clean(root, list(datasets) or None, temporaries)

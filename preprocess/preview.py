@@ -158,11 +158,11 @@ def preview_pair(
         The written paths.
     """
     from adaptlps.preprocess import fidelity
-    from adaptlps.preprocess.runner import target_of
+    from adaptlps.preprocess.runner import virtual_sensor
     from adaptlps.preprocess.stages.aggregate import StaticMap, map_spec
-    from adaptlps.preprocess.stages.common import open_sequence, read_scan
     from adaptlps.preprocess.stages.intensity import intensity_of, intensity_spec
     from adaptlps.preprocess.stages.raycast import raycast_spec, virtual_scan_of
+    from adaptlps.preprocess.stages.scans import open_sequence, read_scan
     from adaptlps.shared.errors import DataError
     from adaptlps.shared.range_image import project_points
     from adaptlps.shared.store import open_store
@@ -170,7 +170,7 @@ def preview_pair(
     cfg = pipeline.config
     src, tgt = cfg.dataset(pair.source), cfg.dataset(pair.target)
     pipeline.virtual_scans(pair)
-    target = target_of(pipeline, pair)
+    target = virtual_sensor(pipeline, pair)
     jobs = [j for js in pipeline.jobs(src, pair.stages).values() for j in js]
     job = next((j for j in jobs if j.sequence == sequence), None) if sequence else jobs[0]
     if job is None:

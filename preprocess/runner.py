@@ -1,134 +1,91 @@
-"""The runner: maps the stages over sequences and scan chunks on any concurrent.futures.Executor.
+"""The runner: maps the stages over sequences and their parts on any concurrent.futures.Executor.
 
-A local process pool by default (``--workers N``); a Dask cluster's executor with
-``--scheduler ADDRESS`` (``distributed.Client(address).get_executor()``; the cache folder must be
-visible to the workers); ``workers=1`` runs everything in this process. Tasks only name their
-inputs (a ``Job`` and a scan range); every stage decides by itself, through the cache, whether
-there is anything to do, so a rerun after a kill resumes where it stopped and a rerun after
-success does nothing.
+Where tasks run is ``adaptlps.preprocess.executor`` (a process pool, a Dask cluster or this
+process). Tasks only name their inputs (a ``Job`` and a scan range); every stage decides by
+itself, through the cache, whether there is anything to do, so a rerun after a kill resumes
+where it stopped and a rerun after success does nothing.
+
+The task graph comes from the stages' descriptors (``stages.graph.Stage``, one ``STAGE`` per
+stage module): a task's key is ``task_key(stage, job, part)``, and its dependencies are the
+tasks of the stage's ``upstream`` stages for the same job (a dependency absent from the graph
+is already cached).
 
 Order for a pair (source -> target):
-1. pose (chunks) of every source and target sequence; the target's mounting estimate (the
+1. pose (parts) of every source and target sequence; the target's mounting estimate (the
    virtual sensor depends on it);
 2. one task graph, each task starting as soon as its inputs exist: map (per sequence) and mesh
-   (chunks) of the source -> raycast chunks -> intensity chunks -> virtual shards, per target
-   variant (pose-corrected, and without correction when ``shards.uncorrected``); target and
+   (parts) of the source -> raycast parts -> intensity parts -> virtual shards, per virtual
+   sensor (pose-corrected, and without correction when ``shards.uncorrected``); target and
    source shards alongside (they need only the pose stage).
 """
 
 from __future__ import annotations
 
-import multiprocessing
-import os
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
-from contextlib import contextmanager
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
 from dataclasses import asdict, dataclass, field
 
 from tqdm.auto import tqdm
 
-from adaptlps.preprocess.cache import StageSpec
 from adaptlps.preprocess.config import DatasetConfig, PairConfig, PipelineConfig, StageConfigs
+from adaptlps.preprocess.executor import Failure, SerialExecutor, run_task
 from adaptlps.preprocess.stages import aggregate, intensity, mesh, poses, raycast, returns, shards
-from adaptlps.preprocess.stages.common import (
-    Job,
-    Target,
-    fingerprint_files,
-    open_sequence,
-    part_spec,
-)
-from adaptlps.shared.errors import AdaptLPSError, ConfigError, DataError
+from adaptlps.preprocess.stages.graph import PART, SEQUENCE, Stage, topological
+from adaptlps.preprocess.stages.job import Job, VirtualSensor
+from adaptlps.preprocess.stages.parts import part_spec
+from adaptlps.preprocess.stages.scans import fingerprint_files, open_sequence
 from adaptlps.shared.store import open_store
 
-# Longest run of consecutive raycast chunks in one task (25 scans each by default): enough to
-# share scenes along a stretch of trajectory, short enough that long sequences still spread
-# over every worker.
-RUN_CHUNKS = 8
+# Every stage the runner schedules, each after its upstream stages.
+STAGES: tuple[Stage, ...] = tuple(
+    topological(
+        [poses.STAGE, aggregate.STAGE, mesh.STAGE, raycast.STAGE, intensity.STAGE, shards.STAGE]
+    )
+)
+
+# Most consecutive raycast parts in one task (25 scans each by default): enough to share scenes
+# along a stretch of trajectory, few enough that long sequences still spread over every worker.
+MAX_PARTS_PER_TASK = 8
 
 
-class SerialExecutor(Executor):
-    """Runs each task at submission, in this process (``--workers 1``, tests, debugging)."""
+def task_key(stage: Stage, job: Job | shards.ShardJob, part: int | None = None) -> str:
+    """The key of a stage's task for a job: the one way the task graph names its nodes.
 
-    def submit(self, fn, /, *args, **kwargs) -> Future:
-        """Run ``fn`` now; its result or exception is in the returned future."""
-        future: Future = Future()
-        try:
-            future.set_result(fn(*args, **kwargs))
-        except Exception as e:  # noqa: BLE001 - handed to the caller through the future
-            future.set_exception(e)
-        # KeyboardInterrupt and SystemExit propagate at once: Ctrl-C stops the run here.
-        return future
-
-
-def _worker_init() -> None:
-    # One BLAS/OpenMP thread per worker process: the pool already uses every core, and idle
-    # BLAS threads spinning on a shared machine slow everything else down.
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-
-
-@contextmanager
-def make_executor(workers: int = 2, scheduler: str | None = None):
-    """The executor to run on: a Dask cluster's, a process pool, or serial.
-
-    Args:
-        workers: processes of the local pool (1: serial, in this process).
-        scheduler: a Dask scheduler address ("tcp://host:8786"); needs dask.distributed.
+    ``<stage>[@target]:<dataset>/<sequence>`` for a sequence stage or the assembly of a
+    per-part stage, ``...:<start>`` for the part starting at scan ``start``, and
+    ``shards:<path>`` for a shard store.
     """
-    if scheduler:
-        try:
-            from distributed import Client
-        except ImportError:
-            raise ConfigError(
-                "--scheduler needs dask.distributed: pip install adaptlps[dask]"
-            ) from None
-        client = Client(scheduler)
-        try:
-            yield client.get_executor()
-        finally:
-            client.close()
-        return
-    if workers <= 1:
-        yield SerialExecutor()
-        return
-    # spawn, not fork: zarr runs an asyncio loop in a thread, which a forked child inherits dead.
-    ctx = multiprocessing.get_context("spawn")
-    old = {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
-    for v in old:
-        os.environ.setdefault(v, "1")
-    try:
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init) as pool:
-            yield pool
-    finally:
-        for v, value in old.items():
-            if value is None:
-                os.environ.pop(v, None)
-            else:
-                os.environ[v] = value
+    if isinstance(job, shards.ShardJob):
+        return f"{stage.name}:{job.path}"
+    key = f"{stage.store_name(job)}:{job.dataset.name}/{job.sequence}"
+    return key if part is None else f"{key}:{part}"
 
 
-def _task(fn: Callable, *args):
-    """Run a stage task; the project's errors travel back as plain tuples (picklable)."""
-    try:
-        return fn(*args)
-    except DataError as e:
-        return _Failure("DataError", (e.where, e.problem))
-    except AdaptLPSError as e:
-        return _Failure(type(e).__name__, (str(e),))
+@dataclass
+class Task:
+    """A node of the task graph: ``fn(*args)`` once every task in ``deps`` is done.
 
+    Attributes:
+        key: unique name, ``task_key(...)`` (dependencies refer to it; a dependency absent from
+            the graph counts as done: its output was already cached).
+        stage: the stage it belongs to, as named in the report (``raycast@nuscenes``).
+        fn, args: what it runs.
+        deps: the keys of the tasks it waits for.
+        blocks: the keys of tasks that must wait for it although they do not read its output:
+            the assembly of an upstream stage whose parts it reads (assembly moves them).
+        local: run in this process (assembling a stage from its parts), not on the executor.
+        units: the parts it computes (progress and the report count parts, not tasks).
+    """
 
-@dataclass(frozen=True)
-class _Failure:
-    kind: str
+    key: str
+    stage: str
+    fn: Callable
     args: tuple
-
-    def raise_(self):
-        if self.kind == "DataError":
-            raise DataError(*self.args)
-        if self.kind == "ConfigError":
-            raise ConfigError(*self.args)
-        raise AdaptLPSError(*self.args)
+    deps: tuple = ()
+    blocks: tuple = ()
+    local: bool = False
+    units: int = 1
 
 
 @dataclass
@@ -152,7 +109,7 @@ class Pipeline:
 
     Args:
         config: the pipeline configuration.
-        executor: where tasks run (see ``make_executor``).
+        executor: where tasks run (see ``executor.make_executor``).
         progress: show a progress bar per stage.
     """
 
@@ -163,7 +120,7 @@ class Pipeline:
         self.executor = executor or SerialExecutor()
         self.progress = progress
         self.report = Report()
-        self.task_of: dict[str, str] = {}  # chunk key -> the task that computes it
+        self.task_of: dict[str, str] = {}  # part key -> the key of the task that computes it
         self._returns: dict = {}  # return models by target (see ``return_model``)
 
     @property
@@ -196,12 +153,110 @@ class Pipeline:
                         s,
                         stages,
                         self.config.run.cache_dir,
-                        self.config.run.chunk_scans,
+                        self.config.run.part_scans,
                         fingerprint_files(str(dataset.root), s, reader.input_files()),
                         len(reader),
                     )
                 )
         return out
+
+    # --- the task graph -------------------------------------------------------------------------
+
+    def _deps(self, stage: Stage, job: Job, parts: Sequence[tuple[int, int]] = ()) -> tuple:
+        """The tasks a task of ``stage`` for ``job`` (computing ``parts``) waits for.
+
+        The same job's task of every upstream stage: its assembled store, or for a stage read
+        part by part (``part_upstream``) the tasks of the same parts. Per-target upstream stages
+        count only for a job with a virtual sensor (a target or source shard store has none).
+        """
+        deps = set()
+        for up in stage.upstream:
+            if up.per_target and job.target is None:
+                continue
+            if up in stage.part_upstream:
+                deps |= {self.task_of.get(k, k) for k in (task_key(up, job, a) for a, _ in parts)}
+            else:
+                deps.add(task_key(up, job))
+        return tuple(sorted(deps))
+
+    def _sequence_tasks(self, stage: Stage, jobs: Sequence[Job], run: Callable) -> list[Task]:
+        """One task per job whose stage store is not current: ``run(job)``."""
+        assert stage.granularity == SEQUENCE, stage.name
+        tasks = [
+            Task(task_key(stage, j), stage.store_name(j), run, (j,), self._deps(stage, j))
+            for j in jobs
+            if not stage.spec(j).is_current()
+        ]
+        self._count(stage.name, len(jobs) - len(tasks))
+        return tasks
+
+    def _part_tasks(
+        self,
+        stage: Stage,
+        jobs: Sequence[Job],
+        run_part: Callable,
+        assemble: Callable,
+        batch: tuple[Callable, int] | None = None,
+    ) -> list[Task]:
+        """Part tasks of the jobs whose stage store is not current, and their assembly.
+
+        One task per missing part, ``run_part(job, start, stop)``, then one local task per job,
+        ``assemble(job)``, once its parts are done. ``batch = (run_parts, per_job)`` makes tasks
+        of consecutive parts instead: each job's missing parts in at most ``per_job`` contiguous
+        groups (and at most ``MAX_PARTS_PER_TASK`` parts each), ``run_parts(job, ((start, stop),
+        ...))``; such a task's key is its first part's, and ``self.task_of`` maps every part's
+        key to the key of the task that computes it.
+        """
+        assert stage.granularity == PART, stage.name
+        tasks = []
+        skipped = 0
+        for j in jobs:
+            spec = stage.spec(j)
+            if spec.is_current():
+                skipped += 1
+                continue
+            name = stage.store_name(j)
+            missing = [(a, b) for a, b in j.parts() if not part_spec(spec, a, b).is_current()]
+            if batch is None:
+                groups = [[p] for p in missing]
+            else:
+                n = max(batch[1], -(-len(missing) // MAX_PARTS_PER_TASK))
+                groups = _contiguous(missing, n)
+            # An upstream stage read part by part is assembled (its parts linked) after them.
+            blocks = tuple(task_key(up, j) for up in stage.part_upstream)
+            keys = []
+            for group in groups:
+                key = task_key(stage, j, group[0][0])
+                if batch is None:
+                    fn, args = run_part, (j, *group[0])
+                else:
+                    fn, args = batch[0], (j, tuple(group))
+                deps = self._deps(stage, j, group)
+                tasks.append(Task(key, name, fn, args, deps, blocks, units=len(group)))
+                keys.append(key)
+                self.task_of.update({task_key(stage, j, a): key for a, _ in group})
+            tasks.append(Task(task_key(stage, j), name, assemble, (j,), tuple(keys), local=True))
+        self._count(stage.store_name(jobs[0]) if jobs else stage.name, skipped)
+        return tasks
+
+    def _shard_tasks(self, shard_jobs: Sequence[shards.ShardJob]) -> list[Task]:
+        """A task per shard store that is not current, after its sequences' upstream tasks."""
+        tasks = []
+        skipped = 0
+        for sj in shard_jobs:
+            self.report.outputs.append(str(sj.path))
+            if shards.shard_spec(sj).is_current():
+                skipped += 1
+                continue
+            key = task_key(shards.STAGE, sj)
+            deps = tuple(sorted({d for j in sj.jobs for d in self._deps(shards.STAGE, j)}))
+            tasks.append(Task(key, shards.STAGE.name, shards.run_shards, (sj,), deps))
+        self._count(shards.STAGE.name, skipped)
+        return tasks
+
+    def _count(self, name: str, skipped: int) -> None:
+        self.report.skipped[name] = self.report.skipped.get(name, 0) + skipped
+        self.report.computed.setdefault(name, 0)
 
     # --- execution ------------------------------------------------------------------------------
 
@@ -209,12 +264,16 @@ class Pipeline:
         """Run a task graph: each task once its dependencies are done; a progress bar per stage.
 
         Executor tasks run as soon as their inputs exist, so stages overlap (the intensity of a
-        chunk starts when its raycast chunk is done; source and target shards fill the cores
-        while the map is built). Local tasks (assembling a stage from its parts: quick file
-        moves) run here, in order.
+        part starts when its raycast part is done; source and target shards fill the cores
+        while the map is built). Local tasks (assembling a stage from its parts: hard links
+        and metadata, quick) run here, in order.
         """
         keys = {t.key for t in tasks}
         pending = {t.key: t for t in tasks}
+        for t in tasks:
+            for b in t.blocks:
+                if b in pending:
+                    pending[b].deps += (t.key,)
         done: set[str] = set()
         running: dict[Future, Task] = {}
         stages = list(dict.fromkeys(t.stage for t in tasks if not t.local))
@@ -234,7 +293,7 @@ class Pipeline:
         last: dict[str, float] = {}
 
         def finished(t: Task, result) -> None:
-            if isinstance(result, _Failure):
+            if isinstance(result, Failure):
                 result.raise_()
             done.add(t.key)
             if not t.local:
@@ -251,10 +310,10 @@ class Pipeline:
                         if all(d in done or d not in keys for d in t.deps):
                             del pending[key]
                             if t.local:
-                                finished(t, _task(t.fn, *t.args))
+                                finished(t, run_task(t.fn, *t.args))
                             else:
                                 first.setdefault(t.stage, time.perf_counter())
-                                running[self.executor.submit(_task, t.fn, *t.args)] = t
+                                running[self.executor.submit(run_task, t.fn, *t.args)] = t
                             progressed = True
                 if not running:
                     if pending:
@@ -276,59 +335,11 @@ class Pipeline:
                 self.report.seconds.get(name, 0.0) + last.get(name, first[name]) - first[name]
             )
 
-    def _chunked(
-        self,
-        name: str,
-        jobs: Sequence[Job],
-        spec_fn,
-        chunk_fn,
-        run_fn,
-        deps=None,
-        runs: tuple[Callable, int] | None = None,
-    ) -> list[Task]:
-        """Chunk tasks of the jobs whose stage output is not current, and their assembly.
-
-        Task keys: ``name:dataset/sequence:start`` for chunks, ``name:dataset/sequence`` for
-        the assembled stage. ``deps(job, start)`` gives a chunk's dependencies.
-
-        ``runs = (runs_fn, per_job)`` makes tasks of consecutive chunks instead: each job's
-        missing chunks in at most ``per_job`` contiguous runs (and at most ``RUN_CHUNKS``
-        chunks each), ``runs_fn(job, ((start, stop), ...))``; a run's key is its first chunk's,
-        and ``self.task_of`` maps every chunk key to the key of the task that computes it.
-        """
-        tasks = []
-        skipped = 0
-        for j in jobs:
-            spec: StageSpec = spec_fn(j)
-            if spec.is_current():
-                skipped += 1
-                continue
-            seq = f"{name}:{j.dataset.name}/{j.sequence}"
-            missing = [(a, b) for a, b in j.chunks() if not part_spec(spec, a, b).is_current()]
-            if runs is None:
-                groups = [[c] for c in missing]
-            else:
-                groups = _contiguous(missing, max(runs[1], -(-len(missing) // RUN_CHUNKS)))
-            parts = []
-            for group in groups:
-                key = f"{seq}:{group[0][0]}"
-                fn, args = (
-                    (chunk_fn, (j, *group[0])) if runs is None else (runs[0], (j, tuple(group)))
-                )
-                task_deps = {d for a, _ in group for d in (deps(j, a) if deps else ())}
-                tasks.append(Task(key, name, fn, args, tuple(sorted(task_deps)), units=len(group)))
-                parts.append(key)
-                self.task_of.update({f"{seq}:{a}": key for a, _ in group})
-            tasks.append(Task(seq, name, run_fn, (j,), tuple(parts), local=True))
-        self.report.skipped[name] = self.report.skipped.get(name, 0) + skipped
-        self.report.computed.setdefault(name, 0)
-        return tasks
+    # --- what the commands run ------------------------------------------------------------------
 
     def run_poses(self, jobs: Sequence[Job]) -> None:
         """The pose stage of every job."""
-        self._run(
-            self._chunked("pose", jobs, poses.pose_spec, poses.run_pose_chunk, poses.run_pose)
-        )
+        self._run(self._part_tasks(poses.STAGE, jobs, poses.run_pose_part, poses.run_pose))
 
     def mounting(self, jobs: Sequence[Job]) -> dict:
         """The estimated sensor mounting of a dataset, from its pose stage."""
@@ -344,7 +355,7 @@ class Pipeline:
         if cfg.return_model == "off":
             return None
         jobs = jobs_by_split.get("train") or [j for js in jobs_by_split.values() for j in js]
-        sensor = shards.target_for(tgt, mounting, stages, True).sensor
+        sensor = VirtualSensor.mounted(tgt, mounting, stages, True).sensor
         key = (
             tgt.name,
             tuple(j.data_key for j in jobs),
@@ -376,99 +387,59 @@ class Pipeline:
         self.report.mounting = mounting
         variants = [True] + ([False] if pair.stages.shards.uncorrected else [])
         keep = self.return_model(tgt, tgt_jobs, mounting, pair.stages)
-        targets = [shards.target_for(tgt, mounting, pair.stages, c, keep) for c in variants]
-        # 2. one graph: map and mesh -> raycast chunks -> intensity chunks -> virtual shards;
+        sensors = [VirtualSensor.mounted(tgt, mounting, pair.stages, c, keep) for c in variants]
+        # 2. one graph: map and mesh -> raycast parts -> intensity parts -> virtual shards;
         # target and source shards (they need only the pose stage) alongside.
-        tasks = []
-        map_done = set()
-        for j in all_src:
-            if aggregate.map_spec(j).is_current():
-                map_done.add(j.sequence)
-            else:
-                tasks.append(Task(f"map:{src.name}/{j.sequence}", "map", aggregate.run_map, (j,)))
-        self.report.skipped["map"] = self.report.skipped.get("map", 0) + len(map_done)
-        self.report.computed.setdefault("map", 0)
-        tasks += self._chunked("mesh", all_src, mesh.mesh_spec, mesh.run_mesh_chunk, mesh.run_mesh)
+        tasks = self._sequence_tasks(aggregate.STAGE, all_src, aggregate.run_map)
+        tasks += self._part_tasks(mesh.STAGE, all_src, mesh.run_mesh_part, mesh.run_mesh)
         params = asdict(pair.stages)
         shard_jobs = []
-        for target in targets:
-            jobs = [j.with_target(target) for j in all_src]
-            ray, inten = f"raycast{target.suffix}", f"intensity{target.suffix}"
-
-            def ray_deps(j, a):
-                return (f"map:{src.name}/{j.sequence}", f"mesh:{src.name}/{j.sequence}")
-
-            def int_deps(j, a, ray=ray):
-                chunk = f"{ray}:{src.name}/{j.sequence}:{a}"
-                return (self.task_of.get(chunk, chunk), f"mesh:{src.name}/{j.sequence}")
-
-            # Raycast in runs of consecutive chunks, so that a worker reuses its scenes; as many
-            # runs per sequence as it takes to keep every worker busy.
-            per_job = -(-self.workers // max(len(jobs) * len(targets), 1))
-            ray_tasks = self._chunked(
-                ray,
+        for sensor in sensors:
+            jobs = [j.with_target(sensor) for j in all_src]
+            # Raycast in tasks of consecutive parts, so that a worker reuses its scenes; as many
+            # tasks per sequence as it takes to keep every worker busy.
+            per_job = -(-self.workers // max(len(jobs) * len(sensors), 1))
+            tasks += self._part_tasks(
+                raycast.STAGE,
                 jobs,
-                raycast.raycast_spec,
-                raycast.run_raycast_chunk,
+                raycast.run_raycast_part,
                 raycast.run_raycast,
-                ray_deps,
-                runs=(raycast.run_raycast_chunks, per_job),
+                batch=(raycast.run_raycast_parts, per_job),
             )
-            int_tasks = self._chunked(
-                inten,
-                jobs,
-                intensity.intensity_spec,
-                intensity.run_intensity_chunk,
-                intensity.run_intensity,
-                int_deps,
+            tasks += self._part_tasks(
+                intensity.STAGE, jobs, intensity.run_intensity_part, intensity.run_intensity
             )
-            # A raycast stage is assembled (its parts moved) only after the intensity chunks
-            # that read those parts are done.
-            int_keys = {t.key for t in int_tasks}
-            for t in ray_tasks:
-                if t.local:
-                    seq = t.key.split(":", 1)[1]
-                    t.deps = t.deps + tuple(k for k in int_keys if k.startswith(f"{inten}:{seq}:"))
-            tasks += ray_tasks + int_tasks
-            for split, js in src_jobs.items():
-                sj = shards.ShardJob(
+            shard_jobs += [
+                shards.ShardJob(
                     "virtual",
                     split,
                     src,
-                    tuple(j.with_target(target) for j in js),
+                    tuple(j.with_target(sensor) for j in js),
                     cfg.run.shards_dir,
-                    target.pose_corrected,
+                    sensor.pose_corrected,
                     src.name,
                     tgt.name,
                     {
                         **params,
-                        "virtual_sensor": target.sensor.to_dict(),
+                        "virtual_sensor": sensor.sensor.to_dict(),
                         "mounting_estimate": mounting,
                     },
                 )
-                deps = tuple(
-                    f"{stage}:{src.name}/{j.sequence}" for j in js for stage in (ray, inten)
-                )
-                shard_jobs.append((sj, deps))
-        shard_jobs += [
-            (sj, ())
-            for sj in self._dataset_shard_jobs(
-                tgt, tgt_jobs, "target", params, variants, src.name, tgt.name
-            )
-        ]
-        shard_jobs += [
-            (sj, ())
-            for sj in self._dataset_shard_jobs(
-                src, src_jobs, "source", params, variants, src.name, ""
-            )
-        ]
+                for split, js in src_jobs.items()
+            ]
+        shard_jobs += self._dataset_shard_jobs(
+            tgt, tgt_jobs, "target", params, variants, src.name, tgt.name
+        )
+        shard_jobs += self._dataset_shard_jobs(
+            src, src_jobs, "source", params, variants, src.name, ""
+        )
         tasks += self._shard_tasks(shard_jobs)
         self._run(tasks)
         return self.report
 
     def _dataset_shard_jobs(
         self, dataset, jobs_by_split, role, params, variants, source_name, target_name
-    ):
+    ) -> list[shards.ShardJob]:
         return [
             shards.ShardJob(
                 role,
@@ -484,18 +455,6 @@ class Pipeline:
             for corrected in variants
             for split, jobs in jobs_by_split.items()
         ]
-
-    def _shard_tasks(self, shard_jobs: list[tuple[shards.ShardJob, tuple]]) -> list[Task]:
-        tasks = []
-        for sj, deps in shard_jobs:
-            self.report.outputs.append(str(sj.path))
-            if shards.shard_spec(sj).is_current():
-                self.report.skipped["shards"] = self.report.skipped.get("shards", 0) + 1
-            else:
-                tasks.append(Task(f"shards:{sj.path}", "shards", shards.run_shards, (sj,), deps))
-        self.report.skipped.setdefault("shards", 0)
-        self.report.computed.setdefault("shards", 0)
-        return tasks
 
     def dataset_shards(self, name: str, roles: Sequence[str] = ("target", "source")) -> Report:
         """Target and/or source shard stores of one dataset (pose stage included)."""
@@ -516,29 +475,27 @@ class Pipeline:
                 name if role == "source" else "",
                 name if role == "target" else "",
             )
-        self._run(self._shard_tasks([(sj, ()) for sj in shard_jobs]))
+        self._run(self._shard_tasks(shard_jobs))
         return self.report
 
 
-@dataclass
-class Task:
-    """A node of the task graph: ``fn(*args)`` once every task in ``deps`` is done.
+def virtual_sensor(
+    pipeline: Pipeline, pair: PairConfig, pose_corrected: bool = True
+) -> VirtualSensor:
+    """The virtual sensor of a pair: the target's sensor as mounted for its virtual scans.
 
-    Attributes:
-        key: unique name (dependencies refer to it; a dependency absent from the graph counts
-            as done: its output was already cached).
-        stage: the stage it belongs to (progress bar, report).
-        local: run in this process (assembling a stage from its parts), not on the executor.
-        units: the chunks it computes (progress and the report count chunks, not tasks).
+    Runs the target's pose stage when the mounting is estimated, and estimates the target's
+    return model (``[raycast] return_model``), as ``Pipeline.virtual_scans`` does.
     """
-
-    key: str
-    stage: str
-    fn: Callable
-    args: tuple
-    deps: tuple = ()
-    local: bool = False
-    units: int = 1
+    tgt = pipeline.config.dataset(pair.target)
+    by_split = pipeline.jobs(tgt, pair.stages)
+    jobs = [j for js in by_split.values() for j in js]
+    mounting = None
+    if _needs_mounting(pair.stages):
+        pipeline.run_poses(jobs)
+        mounting = pipeline.mounting(jobs)
+    keep = pipeline.return_model(tgt, by_split, mounting, pair.stages)
+    return VirtualSensor.mounted(tgt, mounting, pair.stages, pose_corrected, keep)
 
 
 def _contiguous(items: list, n: int) -> list[list]:
@@ -557,16 +514,3 @@ def _needs_mounting(stages: StageConfigs) -> bool:
     return (
         stages.raycast.target_height_m == "estimated" or stages.raycast.target_tilt == "estimated"
     )
-
-
-def target_of(pipeline: Pipeline, pair: PairConfig, pose_corrected: bool = True) -> Target:
-    """The virtual sensor of a pair (runs the target's pose stage if needed)."""
-    tgt = pipeline.config.dataset(pair.target)
-    by_split = pipeline.jobs(tgt, pair.stages)
-    jobs = [j for js in by_split.values() for j in js]
-    mounting = None
-    if _needs_mounting(pair.stages):
-        pipeline.run_poses(jobs)
-        mounting = pipeline.mounting(jobs)
-    keep = pipeline.return_model(tgt, by_split, mounting, pair.stages)
-    return shards.target_for(tgt, mounting, pair.stages, pose_corrected, keep)

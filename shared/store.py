@@ -47,6 +47,7 @@ import zarr
 from zarr.codecs import ZstdCodec
 
 from adaptlps.shared.errors import DataError
+from adaptlps.shared.jsonio import to_jsonable
 
 SHARD_SCHEMA = "adaptlps.shards/1"
 CHANNELS = ("range", "x", "y", "z", "intensity")
@@ -96,23 +97,6 @@ def _created() -> str:
     epoch = os.environ.get("SOURCE_DATE_EPOCH")
     when = _dt.datetime.fromtimestamp(int(epoch), _dt.UTC) if epoch else _dt.datetime.now(_dt.UTC)
     return when.isoformat(timespec="seconds")
-
-
-def to_jsonable(value):
-    """Convert numpy scalars/arrays, tuples and paths into plain JSON values (for zarr attrs)."""
-    return json.loads(json.dumps(value, default=_json_default))
-
-
-def _json_default(value):
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, set | frozenset):
-        return sorted(value)
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
 # --- atomic stores -------------------------------------------------------------------------------

@@ -43,7 +43,7 @@ from torch import nn
 from adaptlps.shared.errors import ConfigError
 from adaptlps.shared.labels import label_space
 from adaptlps.train.calibration import DomainStatistics
-from adaptlps.train.config import ADAPT_METHODS, METHODS, TrainConfig
+from adaptlps.train.config import ADAPT_METHODS, NO_ADAPTER, TrainConfig
 from adaptlps.train.ot import fsot_cost, ms_fsot_loss
 from adaptlps.train.sampling import (
     curriculum_sample,
@@ -65,7 +65,6 @@ __all__ = [
 ]
 
 INTENSITY_CHANNEL = 4
-NO_ADAPTER = tuple(m for m in METHODS if m not in ADAPT_METHODS)  # source-only, oracle
 
 
 # --- IMN ---------------------------------------------------------------------------------------

@@ -7,7 +7,6 @@ on CPU, NCCL on GPUs).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import sys
 from pathlib import Path
@@ -15,6 +14,7 @@ from pathlib import Path
 import click
 
 from adaptlps.shared.errors import AdaptLPSError
+from adaptlps.shared.jsonio import json_option, to_stdout, write_json
 from adaptlps.shared.labels import label_space
 from adaptlps.train.config import (
     METHODS,
@@ -91,12 +91,9 @@ def _device_preset(cfg: TrainConfig, config_file, overrides) -> TrainConfig:
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.argument("shards_dir", type=click.Path(path_type=Path))
-@click.option(
-    "--json",
-    "json_out",
-    type=click.Path(path_type=Path),
-    default=None,
-    help="Where to write the metrics (default: next to the checkpoint).",
+@json_option(
+    "Write the metrics as JSON to PATH ('-' or no PATH: stdout, instead of the table; default:"
+    " eval-ROLE-SPLIT.json next to the checkpoint)."
 )
 @click.option("--split", default="val", show_default=True, help="Target split to evaluate.")
 @click.option(
@@ -123,7 +120,7 @@ def _device_preset(cfg: TrainConfig, config_file, overrides) -> TrainConfig:
     type=click.Choice(["target", "source"]),
     help="Which stores: the dataset's scans as target, or as source (in-domain tests).",
 )
-def eval_main(checkpoint, shards_dir, json_out, split, calibration, workers, dataset, role):
+def eval_main(checkpoint, shards_dir, json_path, split, calibration, workers, dataset, role):
     """Evaluate CHECKPOINT on the target stores in SHARDS_DIR; print the PQ table."""
     from adaptlps.train.evaluate import evaluate_checkpoint
 
@@ -134,15 +131,18 @@ def eval_main(checkpoint, shards_dir, json_out, split, calibration, workers, dat
         space = label_space(result["label_space"])
     except AdaptLPSError as err:
         _fail(err)
+    if to_stdout(json_path):  # stdout carries the JSON alone
+        write_json(json_path, result)
+        return
     click.echo(format_table(result["metrics"], space.things))
     click.echo(
         f"{result['dataset']} {role}/{split}, calibration {result['calibration']}, "
         f"{result['metrics']['scans']} scans"
     )
-    json_out = json_out or Path(checkpoint).with_name(f"eval-{role}-{split}.json")
-    json_out.parent.mkdir(parents=True, exist_ok=True)
-    json_out.write_text(json.dumps(_clean(result), indent=2))
-    click.echo(f"wrote {json_out}")
+    written = write_json(
+        json_path or Path(checkpoint).with_name(f"eval-{role}-{split}.json"), result
+    )
+    click.echo(f"wrote {written}")
 
 
 def format_table(metrics: dict, things: tuple[int, ...] = ()) -> str:
@@ -174,16 +174,6 @@ def format_table(metrics: dict, things: tuple[int, ...] = ()) -> str:
             f"{c['TP']:6d} {c['FP']:6d} {c['FN']:6d}"
         )
     return "\n".join(lines)
-
-
-def _clean(value):
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_clean(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 if __name__ == "__main__":

@@ -10,23 +10,28 @@ checkpoint). Files are TOML with the same keys, the model's under a ``[model]`` 
 
 Overrides are ``key=value`` strings whose value is parsed as a TOML value (``lr=0.01``,
 ``ot_scales=[8,16]``, ``imn=false``, ``out_dir=runs/a``; a bare word is a string, and a
-comma-separated list is a tuple). Unknown keys and values of the wrong type raise ConfigError.
+comma-separated list is a tuple). Unknown keys and values of the wrong type raise ConfigError
+(tables are read by ``adaptlps.shared.config.from_table``).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import tomllib
-import types
 import typing
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from adaptlps.shared.config import from_table, read_toml
 from adaptlps.shared.errors import ConfigError
+from adaptlps.shared.jsonio import to_jsonable
 from adaptlps.shared.labels import LABEL_SPACES
 
-METHODS = ("source-only", "adaptlps", "gca", "udabp", "oracle")
-ADAPT_METHODS = ("adaptlps", "gca", "udabp")
+# The method registry, in the order the paper's tables list the methods; every other list of
+# methods (adapt.py, the benchmark's plan and tables) derives from these.
+BASELINE_METHODS = ("gca", "udabp")  # published adaptation baselines, run as published
+ADAPT_METHODS = (*BASELINE_METHODS, "adaptlps")  # train with an adapter (adapt.py)
+NO_ADAPTER = ("source-only", "oracle")  # the task loss only: the lower and upper bound
+METHODS = (NO_ADAPTER[0], *ADAPT_METHODS, NO_ADAPTER[1])
 SOURCES = ("auto", "virtual", "source")
 OPTIMIZERS = ("sgd", "adam", "adamw")
 SCHEDULES = ("step", "cosine")
@@ -276,21 +281,13 @@ class TrainConfig:
         Raises:
             ConfigError: unreadable TOML, unknown keys, values of the wrong type.
         """
-        data: dict = {}
-        if path is not None:
-            path = Path(path)
-            try:
-                data = tomllib.loads(path.read_text())
-            except OSError as err:
-                raise ConfigError(f"{path}: cannot read config ({err.strerror})") from None
-            except tomllib.TOMLDecodeError as err:
-                raise ConfigError(f"{path}: invalid TOML ({err})") from None
+        data = read_toml(path) if path is not None else {}
         cfg = cls.from_dict(data, where=str(path or "config"))
         return apply_overrides(cfg, overrides)
 
     def to_dict(self) -> dict:
         """Plain JSON-able dict (tuples as lists), the form stored in checkpoints."""
-        return _jsonable(dataclasses.asdict(self))
+        return to_jsonable(self)
 
 
 def apply_overrides(cfg: TrainConfig, overrides: typing.Sequence[str]) -> TrainConfig:
@@ -312,7 +309,7 @@ def apply_overrides(cfg: TrainConfig, overrides: typing.Sequence[str]) -> TrainC
                 data["model"] = value
                 continue
             if not isinstance(data["model"], dict):
-                data["model"] = _jsonable(dataclasses.asdict(_model_from(data["model"], "model")))
+                data["model"] = to_jsonable(_model_from(data["model"], "--set: "))
             data["model"] = {**data["model"], sub: value}
         else:
             data[key] = value
@@ -347,92 +344,31 @@ def _check_choice(name: str, value, choices: tuple) -> None:
         raise ConfigError(f"{name} must be one of {list(choices)}, got {value!r}")
 
 
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    return value
-
-
-def _model_from(value, where: str) -> ModelConfig:
+def _model_from(value, prefix: str) -> ModelConfig:
+    # ``model`` is a preset name, or a table of ModelConfig keys on top of a preset ("preset",
+    # default "cpu"); ``prefix`` starts the messages ("run.toml: ").
     if isinstance(value, ModelConfig):
         return value
     if isinstance(value, str):
         if value not in MODEL_PRESETS:
             raise ConfigError(
-                f"{where}: unknown model preset {value!r}; known: {sorted(MODEL_PRESETS)}"
+                f"{prefix}unknown model preset {value!r}; known: {sorted(MODEL_PRESETS)}"
             )
         return MODEL_PRESETS[value]
     if isinstance(value, dict):
         value = dict(value)
-        base = MODEL_PRESETS["cpu"]
-        if "preset" in value:
-            base = _model_from(value.pop("preset"), where)
-        changed = _build(
-            ModelConfig, {**_jsonable(dataclasses.asdict(base)), **value}, f"{where}.model"
+        base = _model_from(value.pop("preset", "cpu"), prefix)
+        return from_table(
+            ModelConfig,
+            value,
+            where="model",
+            file=prefix.removesuffix(": ") or None,
+            base=base,
+            from_cli=True,
         )
-        return changed
-    raise ConfigError(
-        f"{where}: model must be a preset name or a table, got {type(value).__name__}"
-    )
+    raise ConfigError(f"{prefix}model must be a preset name or a table, got {type(value).__name__}")
 
 
 def _build(cls, data: dict, where: str):
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where}: expected a table, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {unknown} for {cls.__name__}")
-    values = {}
-    for name, raw in data.items():
-        if cls is TrainConfig and name == "model":
-            values[name] = _model_from(raw, where)
-        else:
-            values[name] = _coerce(raw, hints[name], f"{where}: {name}")
-    return replace(cls(), **values) if cls is not TrainConfig else cls(**values)
-
-
-def _coerce(value, hint, where: str):
-    # Accept exactly what the annotation says, with the usual TOML widenings (int -> float,
-    # list -> tuple); everything else is a ConfigError naming the key.
-    origin = typing.get_origin(hint)
-    if origin in (types.UnionType, typing.Union):
-        args = typing.get_args(hint)
-        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
-            if type(None) in args:
-                return None
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _coerce(value, arg, where)
-            except ConfigError:
-                continue
-        raise ConfigError(f"{where} must be {hint}, got {value!r}")
-    if origin is tuple:
-        (item, *_rest) = typing.get_args(hint)
-        if not isinstance(value, list | tuple):
-            value = [value]
-        return tuple(_coerce(v, item, where) for v in value)
-    if hint is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.lower() in ("true", "false", "yes", "no", "on", "off"):
-            return value.lower() in ("true", "yes", "on")
-        raise ConfigError(f"{where} must be true or false, got {value!r}")
-    if hint is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        raise ConfigError(f"{where} must be an integer, got {value!r}")
-    if hint is float:
-        if isinstance(value, int | float) and not isinstance(value, bool):
-            return float(value)
-        raise ConfigError(f"{where} must be a number, got {value!r}")
-    if hint is str:
-        if isinstance(value, str):
-            return value
-        raise ConfigError(f"{where} must be a string, got {value!r}")
-    raise ConfigError(f"{where}: unsupported type {hint}")
+    # The command line's strings (``--set imn=off``, ``lr=none``) are taken in files too.
+    return from_table(cls, data, file=where, convert={"model": _model_from}, from_cli=True)

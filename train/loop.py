@@ -14,11 +14,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 from tqdm import tqdm
 
 from adaptlps.shared.errors import AdaptLPSError, ConfigError, DataError
+from adaptlps.shared.jsonio import to_jsonable
 from adaptlps.shared.labels import LabelSpace
 from adaptlps.train import distributed as dist
 from adaptlps.train.adapt import build_adapter
@@ -291,7 +291,9 @@ def train(
         initial = torch.load(initial_path, map_location="cpu", weights_only=True)
         result.learning = learning_report(cfg.method, history, initial, model.state_dict())
     if rank == 0 and (step == total_steps or stopped_early):
-        (out_dir / "result.json").write_text(json.dumps(_jsonable(result.__dict__), indent=2))
+        (out_dir / "result.json").write_text(
+            json.dumps(to_jsonable(result.__dict__, strict=True), indent=2)
+        )
     dist.close(own_group)
     return result
 
@@ -451,20 +453,6 @@ def _summary(record: dict) -> dict:
     return out
 
 
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
-
-
 class _JsonlLog:
     """Appends one JSON object per line."""
 
@@ -474,7 +462,7 @@ class _JsonlLog:
 
     def write(self, record: dict) -> None:
         with self.path.open("a") as f:
-            f.write(json.dumps(_jsonable(record)) + "\n")
+            f.write(json.dumps(to_jsonable(record, strict=True)) + "\n")
 
 
 class _NullLog:

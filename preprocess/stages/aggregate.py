@@ -32,13 +32,15 @@ from scipy.spatial import cKDTree
 from adaptlps.preprocess import kernels
 from adaptlps.preprocess.cache import StageOutput, StageSpec, cached_stage
 from adaptlps.preprocess.config import MapConfig
-from adaptlps.preprocess.stages.common import Job, dynamic_mask, iter_scans
+from adaptlps.preprocess.stages.graph import SEQUENCE, Stage
+from adaptlps.preprocess.stages.job import Job
+from adaptlps.preprocess.stages.poses import STAGE as POSE_STAGE
 from adaptlps.preprocess.stages.poses import pose_spec
+from adaptlps.preprocess.stages.scans import dynamic_mask, iter_scans
 from adaptlps.shared.errors import DataError
 from adaptlps.shared.sensors import SensorModel
 from adaptlps.shared.store import TMP_MARK, create_array, open_store, write_array
 
-STAGE = "map"
 VERSION = 3
 # Per-point values summed in a voxel: x, y, z offset from the voxel corner (metres), intensity.
 _F = 4
@@ -414,20 +416,24 @@ def check_poses(job: Job, T_world: np.ndarray, frame: np.ndarray) -> None:
         raise DataError(job.where(int(frame[np.argmax(bad)])), "pose is not finite")
 
 
+def map_parameters(job: Job) -> dict:
+    """The map stage's own part of its cache key."""
+    return {
+        "map": job.stages.map,
+        "min_range_m": _min_range(job),
+        # Its beam table sizes the surfels of sparse stretches (the voxels' ``gap``).
+        "source_sensor": job.dataset.sensor.to_dict(),
+    }
+
+
+STAGE = Stage(
+    "map", VERSION, upstream=(POSE_STAGE,), granularity=SEQUENCE, parameters=map_parameters
+)
+
+
 def map_spec(job: Job) -> StageSpec:
     """The map stage's cache spec for a sequence."""
-    return StageSpec(
-        job.path(STAGE),
-        STAGE,
-        VERSION,
-        {
-            "map": job.stages.map,
-            "min_range_m": _min_range(job),
-            # Its beam table sizes the surfels of sparse stretches (the voxels' ``gap``).
-            "source_sensor": job.dataset.sensor.to_dict(),
-        },
-        {"data": job.data_key, "pose": pose_spec(job).key},
-    )
+    return STAGE.spec(job)
 
 
 def _min_range(job: Job) -> float:

@@ -24,22 +24,25 @@ from scipy.spatial import cKDTree
 from adaptlps.preprocess import kernels
 from adaptlps.preprocess.cache import StageOutput, StageSpec, cached_stage
 from adaptlps.preprocess.config import IntensityConfig
-from adaptlps.preprocess.stages.common import (
-    ChunkReader,
-    Job,
-    assemble_by_move,
-    chunk_of,
-    iter_scans,
-    run_part,
-    stage_chunk,
-)
+from adaptlps.preprocess.stages.graph import PART, Stage
+from adaptlps.preprocess.stages.job import Job
+from adaptlps.preprocess.stages.mesh import STAGE as MESH_STAGE
 from adaptlps.preprocess.stages.mesh import mesh_spec, meshes_of_scan
+from adaptlps.preprocess.stages.parts import (
+    PartReader,
+    assemble,
+    part_arrays,
+    run_part,
+    write_scans,
+)
+from adaptlps.preprocess.stages.raycast import STAGE as RAYCAST_STAGE
 from adaptlps.preprocess.stages.raycast import raycast_spec
+from adaptlps.preprocess.stages.scans import iter_scans
 from adaptlps.shared.sensors import SensorModel
-from adaptlps.shared.store import open_store, write_array
+from adaptlps.shared.store import open_store
 
-STAGE = "intensity"
-VERSION = 1
+# 2: one store: root arrays over scan (stages.parts), not a group per part.
+VERSION = 2
 
 
 def estimate_intensity(
@@ -103,20 +106,31 @@ def estimate_intensity(
 # --- the cached wrapper --------------------------------------------------------------------------
 
 
+def intensity_parameters(job: Job) -> dict:
+    """The intensity stage's own part of its cache key."""
+    return {
+        "intensity": job.stages.intensity,
+        # Scans per part (the key's name stays, so caches stay valid).
+        "chunk_scans": job.part_scans,
+        "source_sensor": job.dataset.sensor.to_dict(),
+    }
+
+
+# A part reads the same part of the raycast stage (``parts.part_arrays``), before it is assembled.
+STAGE = Stage(
+    "intensity",
+    VERSION,
+    upstream=(RAYCAST_STAGE, MESH_STAGE),
+    granularity=PART,
+    per_target=True,
+    part_upstream=(RAYCAST_STAGE,),
+    parameters=intensity_parameters,
+)
+
+
 def intensity_spec(job: Job) -> StageSpec:
     """The intensity stage's cache spec (per target) for a sequence."""
-    target = job.require_target()
-    return StageSpec(
-        job.path(STAGE + target.suffix),
-        STAGE + target.suffix,
-        VERSION,
-        {
-            "intensity": job.stages.intensity,
-            "chunk_scans": job.chunk_scans,
-            "source_sensor": job.dataset.sensor.to_dict(),
-        },
-        {"data": job.data_key, "raycast": raycast_spec(job).key, "mesh": mesh_spec(job).key},
-    )
+    return STAGE.spec(job)
 
 
 def _compute_part(job: Job, start: int, stop: int):
@@ -125,37 +139,40 @@ def _compute_part(job: Job, start: int, stop: int):
         sensor = job.require_target().sensor
         H, W = sensor.shape
         rays = sensor.ray_directions().reshape(-1, 3)
-        # The raycast chunk of these scans (from its part store if not assembled yet).
-        rays_chunk = stage_chunk(raycast_spec(job), start, stop)
-        meshes = ChunkReader(open_store(mesh_spec(job).path))
+        # The raycast part of these scans (from its part store if not assembled yet).
+        rays_part = part_arrays(raycast_spec(job), start, stop)
+        meshes = PartReader(open_store(mesh_spec(job).path))
         reader = job.reader()
         out = np.zeros((stop - start, H, W), np.float32)
         frames = []
         for k, (i, scan) in enumerate(
             iter_scans(reader, start, stop, job.dataset.name, job.sequence)
         ):
-            j, chunk = i - start, rays_chunk
-            rng = chunk["range"][j].reshape(-1)
+            j = i - start
+            rng = rays_part["range"][j].reshape(-1)
             hit = np.flatnonzero(rng > 0)
             # Virtual hits into the source sensor's frame, where the source points are.
-            p = kernels.transform_f64(chunk["T_source_virtual"][j], rays[hit] * rng[hit, None])
-            mesh = meshes_of_scan(meshes, i)
-            src = np.concatenate([scan.points, mesh.samples]).astype(np.float32)
-            src_int = np.concatenate([scan.intensity, mesh.sample_intensity]).astype(np.float32)
-            fallback = chunk["surface_intensity"][j].reshape(-1)[hit]
+            p = kernels.transform_f64(rays_part["T_source_virtual"][j], rays[hit] * rng[hit, None])
+            scan_meshes = meshes_of_scan(meshes, i)
+            src = np.concatenate([scan.points, scan_meshes.samples]).astype(np.float32)
+            src_int = np.concatenate([scan.intensity, scan_meshes.sample_intensity]).astype(
+                np.float32
+            )
+            fallback = rays_part["surface_intensity"][j].reshape(-1)[hit]
             image = out[k].reshape(-1)
             image[hit] = estimate_intensity(
                 p.astype(np.float32), src, src_int, fallback, cfg, job.dataset.sensor
             )
             frames.append(scan.frame)
-        write_array(group, "intensity", out, ("scan", "row", "col"))  # a chunk per part
-        write_array(group, "frame", np.array(frames, np.int32), ("scan",))
+        c = job.part_scans
+        write_scans(group, "intensity", out, ("scan", "row", "col"), c)  # a chunk per part
+        write_scans(group, "frame", np.array(frames, np.int32), ("scan",), c)
         return None
 
     return compute
 
 
-def run_intensity_chunk(job: Job, start: int, stop: int) -> None:
+def run_intensity_part(job: Job, start: int, stop: int) -> None:
     """Compute (or reuse) the intensities of virtual scans [start, stop) (a part store)."""
     run_part(intensity_spec(job), start, stop, _compute_part(job, start, stop))
 
@@ -163,18 +180,17 @@ def run_intensity_chunk(job: Job, start: int, stop: int) -> None:
 def run_intensity(job: Job) -> StageOutput:
     """The intensity stage of a sequence for ``job.target``.
 
-    Chunk groups hold intensity [scan, row, col] and frame [scan].
+    Its store holds intensity [scan, row, col], frame [scan] and part_start, part_stop [part].
     """
     spec = intensity_spec(job)
     if spec.is_current():
         return cached_stage(spec, lambda g: None)
-    return assemble_by_move(spec, job.chunks(), lambda a, b: _compute_part(job, a, b))
+    return assemble(spec, job.parts(), lambda a, b: _compute_part(job, a, b))
 
 
-def intensity_of(group: zarr.Group | ChunkReader, index: int) -> np.ndarray:
-    """(H, W) intensity of virtual scan ``index`` of an assembled intensity group (or reader)."""
-    if isinstance(group, ChunkReader):
-        k, chunk = group.chunk(index)
-        return chunk["intensity"][k]
-    start, chunk = chunk_of(group, index)
-    return chunk["intensity"][index - start]
+def intensity_of(group: zarr.Group | PartReader, index: int) -> np.ndarray:
+    """(H, W) intensity of virtual scan ``index`` of an assembled intensity store (or reader)."""
+    if isinstance(group, PartReader):
+        k, part = group.part(index)
+        return part["intensity"][k]
+    return group["intensity"][index]

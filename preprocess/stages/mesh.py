@@ -20,19 +20,20 @@ from scipy.spatial import Delaunay, QhullError
 from adaptlps.preprocess import kernels
 from adaptlps.preprocess.cache import StageOutput, StageSpec, cached_stage
 from adaptlps.preprocess.config import MeshConfig
-from adaptlps.preprocess.stages.common import (
-    ChunkReader,
-    Job,
-    assemble_by_move,
-    chunk_of,
-    dynamic_mask,
-    iter_scans,
-    ragged,
+from adaptlps.preprocess.stages.graph import PART, Stage
+from adaptlps.preprocess.stages.job import Job
+from adaptlps.preprocess.stages.parts import (
+    PartReader,
+    assemble,
+    run_part,
+    scan_slice,
+    write_ragged,
+    write_scans,
 )
-from adaptlps.shared.store import write_array
+from adaptlps.preprocess.stages.scans import dynamic_mask, iter_scans
 
-STAGE = "mesh"
-VERSION = 1
+# 2: one store: root arrays over scan and flat vertex/triangle/sample dims (stages.parts).
+VERSION = 2
 
 
 @dataclass
@@ -202,32 +203,35 @@ def mesh_instances(
 # --- the cached wrapper --------------------------------------------------------------------------
 
 MESH_FIELDS = (
-    # name, dtype, width, ragged-by
-    ("vertices", np.float32, 3, "vertex"),
-    ("vertex_intensity", np.float32, None, "vertex"),
-    ("triangles", np.int32, 3, "triangle"),
-    ("semantic", np.uint8, None, "triangle"),
-    ("instance", np.uint32, None, "triangle"),
-    ("samples", np.float32, 3, "sample"),
-    ("sample_intensity", np.float32, None, "sample"),
+    # name, dtype, trailing dims, the flat dim it is ragged along
+    ("vertices", np.float32, ("xyz",), "vertex"),
+    ("vertex_intensity", np.float32, (), "vertex"),
+    ("triangles", np.int32, ("corner",), "triangle"),
+    ("semantic", np.uint8, (), "triangle"),
+    ("instance", np.uint32, (), "triangle"),
+    ("samples", np.float32, ("xyz",), "sample"),
+    ("sample_intensity", np.float32, (), "sample"),
 )
+
+
+def mesh_parameters(job: Job) -> dict:
+    """The mesh stage's own part of its cache key."""
+    return {
+        "mesh": job.stages.mesh,
+        "dynamic": job.stages.map.dynamic,
+        # Scans per part (the key's name stays, so caches stay valid).
+        "chunk_scans": job.part_scans,
+        # The assembled stage holds every part: a sequence that grew needs a new one.
+        "n_scans": job.n_scans,
+    }
+
+
+STAGE = Stage("mesh", VERSION, granularity=PART, parameters=mesh_parameters)
 
 
 def mesh_spec(job: Job) -> StageSpec:
     """The mesh stage's cache spec for a sequence."""
-    return StageSpec(
-        job.path(STAGE),
-        STAGE,
-        VERSION,
-        {
-            "mesh": job.stages.mesh,
-            "dynamic": job.stages.map.dynamic,
-            "chunk_scans": job.chunk_scans,
-            # The assembled stage holds every chunk: a sequence that grew needs a new one.
-            "n_scans": job.n_scans,
-        },
-        {"data": job.data_key},
-    )
+    return STAGE.spec(job)
 
 
 def _compute_part(job: Job, start: int, stop: int):
@@ -248,8 +252,8 @@ def _compute_part(job: Job, start: int, stop: int):
                 )
             )
             frames.append(scan.frame)
-        write_mesh_arrays(group, meshes)
-        write_array(group, "frame", np.array(frames, np.int32), ("scan",))
+        write_mesh_arrays(group, meshes, job.part_scans)
+        write_scans(group, "frame", np.array(frames, np.int32), ("scan",), job.part_scans)
         return {
             "n_triangles": int(sum(len(m.triangles) for m in meshes)),
             "n_instances": int(sum(len(np.unique(m.instance)) for m in meshes)),
@@ -258,37 +262,43 @@ def _compute_part(job: Job, start: int, stop: int):
     return compute
 
 
-def write_mesh_arrays(group: zarr.Group, meshes: list[DynamicMeshes]) -> None:
-    """Store per-scan meshes as ragged arrays with ``<kind>_offset`` [scan_edge]."""
-    done = set()
-    for name, dtype, width, kind in MESH_FIELDS:
-        data, offset = ragged([getattr(m, name) for m in meshes], dtype, width)
-        dims = (kind, "xyz") if width else (kind,)
-        write_array(group, name, data, dims)
-        if kind not in done:
-            write_array(group, f"{kind}_offset", offset, ("scan_edge",))
-            done.add(kind)
+def write_mesh_arrays(group: zarr.Group, meshes: list[DynamicMeshes], part_scans: int) -> None:
+    """Store a part's meshes as ragged arrays along vertex, triangle and sample.
+
+    Each flat dim gets ``<dim>_offset`` and ``<dim>_count`` [scan]; triangle corners index the
+    scan's own vertices (``vertices[scan_slice(..., "vertex", i)]``).
+    """
+    for item in dict.fromkeys(kind for *_, kind in MESH_FIELDS):
+        fields = {
+            name: ([getattr(m, name) for m in meshes], dtype, rest)
+            for name, dtype, rest, kind in MESH_FIELDS
+            if kind == item
+        }
+        write_ragged(group, item, fields, part_scans)
 
 
-def read_meshes(arrays, local: int) -> DynamicMeshes:
-    """The meshes of scan ``local`` of a mesh chunk (a group or a dict of its arrays)."""
+def read_meshes(arrays, index: int) -> DynamicMeshes:
+    """The meshes of scan ``index`` of a mesh store, or of a part's arrays (``PartReader``)."""
     out = {}
     for name, _, _, kind in MESH_FIELDS:
-        off = arrays[f"{kind}_offset"]
-        a, b = int(off[local]), int(off[local + 1])
-        out[name] = np.asarray(arrays[name][a:b])
+        out[name] = np.asarray(arrays[name][scan_slice(arrays, kind, index)])
     return DynamicMeshes(**out)
 
 
-def run_mesh_chunk(job: Job, start: int, stop: int) -> None:
+def run_mesh_part(job: Job, start: int, stop: int) -> None:
     """Compute (or reuse) the meshes of scans [start, stop) (a part store)."""
-    from adaptlps.preprocess.stages.common import run_part
-
     run_part(mesh_spec(job), start, stop, _compute_part(job, start, stop))
 
 
 def run_mesh(job: Job) -> StageOutput:
-    """The mesh stage of a sequence: chunk groups ``chunks/<start>-<stop>`` of ragged arrays."""
+    """The mesh stage of a sequence: the parts' ragged arrays, assembled (``stages.parts``).
+
+    Its store holds vertices [vertex, xyz] and vertex_intensity [vertex]; triangles
+    [triangle, corner] (indices into the scan's own vertices), semantic and instance
+    [triangle]; samples [sample, xyz] and sample_intensity [sample]; for each of vertex,
+    triangle and sample ``<item>_offset`` and ``<item>_count`` [scan] (scan i owns items
+    offset[i] : offset[i] + count[i]); frame [scan]; part_start, part_stop [part].
+    """
     spec = mesh_spec(job)
     if spec.is_current():
         return cached_stage(spec, lambda g: None)
@@ -296,13 +306,12 @@ def run_mesh(job: Job) -> StageOutput:
     def fold(stats):
         return {k: int(sum(s.get(k, 0) for s in stats)) for k in ("n_triangles", "n_instances")}
 
-    return assemble_by_move(spec, job.chunks(), lambda a, b: _compute_part(job, a, b), fold)
+    return assemble(spec, job.parts(), lambda a, b: _compute_part(job, a, b), fold)
 
 
-def meshes_of_scan(mesh: zarr.Group | ChunkReader, index: int) -> DynamicMeshes:
-    """The meshes of scan ``index`` of an assembled mesh stage group (or its ChunkReader)."""
-    if isinstance(mesh, ChunkReader):
-        local, arrays = mesh.chunk(index)
+def meshes_of_scan(mesh: zarr.Group | PartReader, index: int) -> DynamicMeshes:
+    """The meshes of scan ``index`` of an assembled mesh store (or its PartReader)."""
+    if isinstance(mesh, PartReader):
+        local, arrays = mesh.part(index)
         return read_meshes(arrays, local)
-    start, chunk = chunk_of(mesh, index)
-    return read_meshes(chunk, index - start)
+    return read_meshes(mesh, index)

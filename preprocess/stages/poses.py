@@ -3,7 +3,7 @@
 Per scan, RANSAC fits the road plane to points below the sensor with the normal within
 ``max_normal_angle_deg`` of +Z (``adaptlps.shared.estimation.fit_road_plane``). The correction
 ``T_corrected_sensor`` rotates the sensor parallel to the plane and shifts it so the plane lies
-``target_height_m`` below it. Scans without a plausible plane (too few inliers, an implausible
+``corrected_height_m`` below it. Scans without a plausible plane (too few inliers, an implausible
 height, or a height far from the sequence's median: a sidewalk, a car roof) take the sequence's
 median plane instead; how many did is stored in the stage's attributes.
 
@@ -21,17 +21,14 @@ import zarr
 
 from adaptlps.preprocess.cache import StageOutput, StageSpec, cached_stage, remove_parts
 from adaptlps.preprocess.config import PoseConfig
-from adaptlps.preprocess.stages.common import (
-    Job,
-    iter_scans,
-    parts_dir,
-    run_part,
-)
+from adaptlps.preprocess.stages.graph import PART, Stage
+from adaptlps.preprocess.stages.job import Job
+from adaptlps.preprocess.stages.parts import parts_dir, run_part
+from adaptlps.preprocess.stages.scans import iter_scans
 from adaptlps.shared.errors import DataError
 from adaptlps.shared.estimation import RoadPlane, fit_road_plane
 from adaptlps.shared.store import write_array
 
-STAGE = "pose"
 VERSION = 3
 REFINE_POINTS = 20000
 
@@ -42,7 +39,7 @@ def estimate_road_plane(points: np.ndarray, cfg: PoseConfig, frame: int = 0) -> 
     Args:
         points: (N, 3) float32, metres, sensor frame.
         cfg: the pose parameters.
-        frame: the scan's frame index (seeds RANSAC, so results do not depend on chunking).
+        frame: the scan's frame index (seeds RANSAC, so results do not depend on the parts).
     """
     plane = fit_road_plane(
         points,
@@ -99,7 +96,7 @@ class PoseCorrection:
 
     Attributes:
         T_corrected_sensor: (N, 4, 4) float64; maps sensor-frame points into the corrected
-            frame (level, road plane at z = -target_height_m).
+            frame (level, road plane at z = -corrected_height_m).
         normal: (N, 3) float64 road normal used per scan (sensor frame, n_z > 0).
         height_m: (N,) float64 sensor height above the road plane used per scan.
         plausible: (N,) bool, the scan's own plane was plausible.
@@ -174,7 +171,7 @@ def correct_poses(
     T = (
         np.stack(
             [
-                RoadPlane(used_n[i], float(used_h[i]), 1.0, 0).correction(cfg.target_height_m)
+                RoadPlane(used_n[i], float(used_h[i]), 1.0, 0).correction(cfg.corrected_height_m)
                 for i in range(n)
             ]
         )
@@ -199,15 +196,18 @@ def tilt_from_normal(normal: np.ndarray) -> tuple[float, float]:
 # --- the cached wrapper --------------------------------------------------------------------------
 
 
+def pose_parameters(job: Job) -> dict:
+    """The pose stage's own part of its cache key."""
+    # "chunk_scans" names the scans per part: the key's name stays, so caches stay valid.
+    return {"pose": job.stages.pose, "chunk_scans": job.part_scans, "n_scans": job.n_scans}
+
+
+STAGE = Stage("pose", VERSION, granularity=PART, parameters=pose_parameters)
+
+
 def pose_spec(job: Job) -> StageSpec:
     """The pose stage's cache spec for a sequence."""
-    return StageSpec(
-        job.path(STAGE),
-        STAGE,
-        VERSION,
-        {"pose": job.stages.pose, "chunk_scans": job.chunk_scans, "n_scans": job.n_scans},
-        {"data": job.data_key},
-    )
+    return STAGE.spec(job)
 
 
 def _compute_part(job: Job, start: int, stop: int):
@@ -239,7 +239,7 @@ def _compute_part(job: Job, start: int, stop: int):
     return compute
 
 
-def run_pose_chunk(job: Job, start: int, stop: int) -> None:
+def run_pose_part(job: Job, start: int, stop: int) -> None:
     """Compute (or reuse) the road planes of scans [start, stop) (a part store)."""
     run_part(pose_spec(job), start, stop, _compute_part(job, start, stop))
 
@@ -258,7 +258,7 @@ def run_pose(job: Job) -> StageOutput:
         raise DataError(job.where(), "sequence has no scans")
 
     def compute(group: zarr.Group):
-        parts = [run_part(spec, a, b, _compute_part(job, a, b)).group for a, b in job.chunks()]
+        parts = [run_part(spec, a, b, _compute_part(job, a, b)).group for a, b in job.parts()]
 
         def cat(name):
             return np.concatenate([p[name][:] for p in parts])

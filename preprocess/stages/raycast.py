@@ -9,7 +9,7 @@ pixel into
 - the scan's dynamic-instance meshes (a small scene per scan).
 
 The nearest hit wins and carries the semantic and instance label (and the surface intensity) of
-what it hit. With the target's return model (``Target.return_keep``, see ``stages.returns``)
+what it hit. With the target's return model (``VirtualSensor.return_keep``, see ``stages.returns``)
 the returns its sensor would not record (ego body, dark road) are then dropped, seeded per
 frame.
 
@@ -35,23 +35,22 @@ import zarr
 from adaptlps.preprocess import kernels
 from adaptlps.preprocess.cache import StageOutput, StageSpec, cached_stage
 from adaptlps.preprocess.config import RaycastConfig
+from adaptlps.preprocess.stages.aggregate import STAGE as MAP_STAGE
 from adaptlps.preprocess.stages.aggregate import MapTile, StaticMap, map_spec
-from adaptlps.preprocess.stages.common import (
-    ChunkReader,
-    Job,
-    assemble_by_move,
-    chunk_of,
-    run_part,
-)
+from adaptlps.preprocess.stages.graph import PART, Stage
+from adaptlps.preprocess.stages.job import Job
+from adaptlps.preprocess.stages.mesh import STAGE as MESH_STAGE
 from adaptlps.preprocess.stages.mesh import DynamicMeshes, mesh_spec, meshes_of_scan
+from adaptlps.preprocess.stages.parts import PartReader, assemble, run_part, write_scans
+from adaptlps.preprocess.stages.poses import STAGE as POSE_STAGE
 from adaptlps.preprocess.stages.poses import pose_spec
 from adaptlps.preprocess.stages.returns import apply_return_model
 from adaptlps.shared.labels import label_space
 from adaptlps.shared.sensors import SensorModel
-from adaptlps.shared.store import open_store, write_array
+from adaptlps.shared.store import open_store
 
-STAGE = "raycast"
-VERSION = 2
+# 3: one store: root arrays over scan (stages.parts), not a group per part.
+VERSION = 3
 
 MISS, STATIC, DYNAMIC = 0, 1, 2
 
@@ -460,20 +459,31 @@ def tiles_for_block(
 # --- the cached wrapper --------------------------------------------------------------------------
 
 
+def raycast_parameters(job: Job) -> dict:
+    """The raycast stage's own part of its cache key (the virtual sensor included)."""
+    return {
+        "raycast": job.stages.raycast,
+        "target": job.require_target().parameters(),
+        # Scans per part (the key's name stays, so caches stay valid).
+        "chunk_scans": job.part_scans,
+    }
+
+
+# The scans reach it through the map and the meshes: the data key is not an input of its own.
+STAGE = Stage(
+    "raycast",
+    VERSION,
+    upstream=(POSE_STAGE, MAP_STAGE, MESH_STAGE),
+    granularity=PART,
+    per_target=True,
+    reads_data=False,
+    parameters=raycast_parameters,
+)
+
+
 def raycast_spec(job: Job) -> StageSpec:
     """The raycast stage's cache spec (per target) for a sequence."""
-    target = job.require_target()
-    return StageSpec(
-        job.path(STAGE + target.suffix),
-        STAGE + target.suffix,
-        VERSION,
-        {
-            "raycast": job.stages.raycast,
-            "target": target.parameters(),
-            "chunk_scans": job.chunk_scans,
-        },
-        {"map": map_spec(job).key, "mesh": mesh_spec(job).key, "pose": pose_spec(job).key},
-    )
+    return STAGE.spec(job)
 
 
 def virtual_poses(job: Job, pose: zarr.Group) -> tuple[np.ndarray, np.ndarray]:
@@ -498,7 +508,7 @@ def _compute_part(job: Job, start: int, stop: int):
         H, W = sensor.shape
         pose = open_store(pose_spec(job).path)
         static_map = StaticMap(open_store(map_spec(job).path))
-        meshes = ChunkReader(open_store(mesh_spec(job).path))
+        meshes = PartReader(open_store(mesh_spec(job).path))
         T_world_virtual, T_out_virtual = virtual_poses(job, pose)
         T_world_source = pose["T_world_sensor"][:]
         origin = static_map.origin
@@ -508,7 +518,7 @@ def _compute_part(job: Job, start: int, stop: int):
         target = job.require_target()
         keep = None if target.return_keep is None else np.asarray(target.return_keep)
         frames = pose["frame"][:]
-        # The chunk's images are kept in memory and written once (one zarr call per array).
+        # The part's images are kept in memory and written once (one zarr call per array).
         out = {
             "range": np.zeros((n, H, W), np.float32),
             "semantic": np.zeros((n, H, W), np.uint8),
@@ -542,43 +552,48 @@ def _compute_part(job: Job, start: int, stop: int):
             out["instance"][k] = vs.instance
             out["surface_intensity"][k] = vs.surface_intensity
             out["hit_kind"][k] = vs.hit_kind
-        # One zarr chunk per part: its readers take whole parts (ChunkReader), and a chunk per
+        # One zarr chunk per part: its readers take whole parts (PartReader), and a chunk per
         # scan costs three times the CPU to write (~1 ms of zarr overhead per chunk).
+        c = job.part_scans
         for name, data in out.items():
-            write_array(group, name, data, ("scan", "row", "col"))
+            write_scans(group, name, data, ("scan", "row", "col"), c)
         T_sv = np.linalg.inv(T_world_source[start:stop]) @ T_world_virtual[start:stop]
-        write_array(group, "T_world_virtual", T_world_virtual[start:stop], ("scan", "i", "j"))
-        write_array(group, "T_source_virtual", T_sv, ("scan", "i", "j"))
-        write_array(group, "T_out_virtual", T_out_virtual[start:stop], ("scan", "i", "j"))
-        write_array(group, "frame", pose["frame"][start:stop], ("scan",))
+        for name, data in (
+            ("T_world_virtual", T_world_virtual[start:stop]),
+            ("T_source_virtual", T_sv),
+            ("T_out_virtual", T_out_virtual[start:stop]),
+        ):
+            write_scans(group, name, data, ("scan", "i", "j"), c)
+        write_scans(group, "frame", pose["frame"][start:stop], ("scan",), c)
         return {"hits": int((out["range"] > 0).sum()), "rays": n * H * W}
 
     return compute
 
 
-def run_raycast_chunk(job: Job, start: int, stop: int) -> None:
+def run_raycast_part(job: Job, start: int, stop: int) -> None:
     """Compute (or reuse) the virtual scans [start, stop) (a part store)."""
     run_part(raycast_spec(job), start, stop, _compute_part(job, start, stop))
 
 
-def run_raycast_chunks(job: Job, ranges: tuple[tuple[int, int], ...]) -> None:
+def run_raycast_parts(job: Job, ranges: tuple[tuple[int, int], ...]) -> None:
     """Consecutive parts of a sequence in one process, one after the other.
 
     Their scans then share this process's scene cache: handed to workers one part at a time,
     parts of one block alternate between workers and each worker builds every block's scene
     (measured on 200 scans with block scenes: 9 builds instead of 5, +48% raycast CPU). Each
-    part is written (or skipped) as ``run_raycast_chunk`` does, so a run killed half-way keeps
+    part is written (or skipped) as ``run_raycast_part`` does, so a task killed half-way keeps
     the parts it finished.
     """
     for a, b in ranges:
-        run_raycast_chunk(job, a, b)
+        run_raycast_part(job, a, b)
 
 
 def run_raycast(job: Job) -> StageOutput:
     """The raycast stage of a sequence for ``job.target``.
 
-    Chunk groups hold range, semantic, instance, surface_intensity, hit_kind [scan, row, col],
-    T_world_virtual, T_source_virtual, T_out_virtual [scan, 4, 4] and frame [scan].
+    Its store holds range, semantic, instance, surface_intensity, hit_kind [scan, row, col],
+    T_world_virtual, T_source_virtual, T_out_virtual [scan, i, j], frame [scan] and the parts'
+    ranges part_start, part_stop [part].
     """
     spec = raycast_spec(job)
     if spec.is_current():
@@ -588,16 +603,15 @@ def run_raycast(job: Job) -> StageOutput:
         hits, rays = sum(s.get("hits", 0) for s in stats), sum(s.get("rays", 0) for s in stats)
         return {"hits": hits, "rays": rays, "hit_ratio": hits / max(rays, 1)}
 
-    return assemble_by_move(spec, job.chunks(), lambda a, b: _compute_part(job, a, b), fold)
+    return assemble(spec, job.parts(), lambda a, b: _compute_part(job, a, b), fold)
 
 
-def virtual_scan_of(group: zarr.Group | ChunkReader, index: int) -> tuple[VirtualScan, dict]:
-    """Scan ``index`` of an assembled raycast group (or its ChunkReader), and its poses."""
-    if isinstance(group, ChunkReader):
-        k, chunk = group.chunk(index)
+def virtual_scan_of(group: zarr.Group | PartReader, index: int) -> tuple[VirtualScan, dict]:
+    """Scan ``index`` of an assembled raycast store (or its PartReader), and its poses."""
+    if isinstance(group, PartReader):
+        k, chunk = group.part(index)
     else:
-        start, chunk = chunk_of(group, index)
-        k = index - start
+        k, chunk = index, group
     rng = chunk["range"][k]
     vs = VirtualScan(
         rng,

@@ -135,7 +135,7 @@ def estimate_return_model(
     Returns:
         (H, B) float64 keep probability.
     """
-    from adaptlps.preprocess.stages.common import open_sequence, read_scan
+    from adaptlps.preprocess.stages.scans import open_sequence, read_scan
 
     readers = [open_sequence(dataset, s, labels=False, require_poses=False) for s in sequences]
     index = [(k, i) for k, r in enumerate(readers) for i in range(len(r))]

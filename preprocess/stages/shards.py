@@ -3,7 +3,7 @@
 Three roles, each per split, each optionally also without pose correction (the ablation):
 
 - ``virtual``: source scans rendered as the target sensor (raycast + intensity stages), in the
-  source's corrected frame (level, ``pose.target_height_m`` above the road);
+  source's corrected frame (level, ``pose.corrected_height_m`` above the road);
 - ``target``: real target scans projected with the target sensor, in their corrected frame;
   labels are kept for evaluation only (``labels_for_evaluation_only``) and every original point
   keeps its pixel (``with_points``), so evaluation runs on all points;
@@ -28,17 +28,32 @@ import zarr
 from adaptlps.preprocess import kernels
 from adaptlps.preprocess.cache import StageOutput, StageSpec, cached_stage
 from adaptlps.preprocess.config import DatasetConfig, StageConfigs
-from adaptlps.preprocess.stages.common import ChunkReader, Job, Target, iter_scans
+from adaptlps.preprocess.stages.graph import SPLIT, Stage
+from adaptlps.preprocess.stages.intensity import STAGE as INTENSITY_STAGE
 from adaptlps.preprocess.stages.intensity import intensity_of, intensity_spec
+from adaptlps.preprocess.stages.job import Job
+from adaptlps.preprocess.stages.parts import PartReader
+from adaptlps.preprocess.stages.poses import STAGE as POSE_STAGE
 from adaptlps.preprocess.stages.poses import pose_spec
+from adaptlps.preprocess.stages.raycast import STAGE as RAYCAST_STAGE
 from adaptlps.preprocess.stages.raycast import VirtualScan, raycast_spec, virtual_scan_of
+from adaptlps.preprocess.stages.scans import iter_scans
 from adaptlps.shared.range_image import build_range_image
 from adaptlps.shared.scan import Scan
 from adaptlps.shared.sensors import SensorModel
-from adaptlps.shared.store import ShardWriter, open_store, shard_attrs
+from adaptlps.shared.store import CHANNELS, ShardWriter, open_store, shard_attrs
 
-STAGE = "shards"
-VERSION = 1
+# 2: the channel names of range_image as a ``channel`` coordinate (the arrays are unchanged).
+VERSION = 2
+# One store per split and role. Its inputs, per sequence: a virtual store reads the raycast and
+# intensity stages (rendered with the jobs' virtual sensor); a target or source store reads the
+# scans and, pose-corrected, the pose stage (``shard_spec``).
+STAGE = Stage(
+    "shards",
+    VERSION,
+    upstream=(POSE_STAGE, RAYCAST_STAGE, INTENSITY_STAGE),
+    granularity=SPLIT,
+)
 
 
 def virtual_image(
@@ -170,15 +185,15 @@ def shard_spec(sj: ShardJob) -> StageSpec:
             )
     return StageSpec(
         sj.path,
-        f"{STAGE}/{sj.role}",
-        VERSION,
+        f"{STAGE.name}/{sj.role}",
+        STAGE.version,
         {
             "role": sj.role,
             "split": sj.split,
             "pose_corrected": sj.pose_corrected,
             "sensor": sj.sensor.to_dict(),
             "scans_per_chunk": sj.stages.shards.scans_per_chunk,
-            "canonical_height_m": sj.stages.pose.target_height_m,
+            "canonical_height_m": sj.stages.pose.corrected_height_m,
         },
         inputs,
     )
@@ -198,7 +213,7 @@ def run_shards(sj: ShardJob) -> StageOutput:
         label_space=sj.dataset.label_space,
         pose_corrected=sj.pose_corrected,
         sequences=[j.sequence for j in sj.jobs],
-        parameters={**sj.parameters, "canonical_height_m": sj.stages.pose.target_height_m},
+        parameters={**sj.parameters, "canonical_height_m": sj.stages.pose.corrected_height_m},
     )
     if spec.is_current():
         return cached_stage(spec, lambda g: None, attrs)
@@ -215,16 +230,31 @@ def run_shards(sj: ShardJob) -> StageOutput:
                 writer.write(i, image, mask, sem, inst, frame, s, points)
                 i += 1
         writer.close()
+        write_channel_coordinate(group)
         return {"n_scans": n_total, "n_sequences": len(sj.jobs)}
 
     return cached_stage(spec, compute, attrs)
 
 
+def write_channel_coordinate(group: zarr.Group) -> None:
+    """The names of ``range_image``'s channels as a ``channel`` coordinate array.
+
+    xarray makes a 1-d array named after its dimension that dimension's coordinate, so
+    ``ds.range_image.sel(channel="z")`` works in a notebook.
+    """
+    # zarr's variable-length "string" dtype: its fixed-length one (numpy's <U9) has no v3
+    # specification yet, and zarr warns whenever it opens one.
+    names = group.create_array(
+        "channel", shape=(len(CHANNELS),), dtype=str, dimension_names=["channel"], fill_value=""
+    )
+    names[...] = np.array(CHANNELS, dtype=object)
+
+
 def _images(sj: ShardJob, job: Job):
     if sj.role == "virtual":
-        # Whole chunks at a time: one zarr read per array per chunk, not per scan.
-        ray_group = ChunkReader(open_store(raycast_spec(job).path))
-        int_group = ChunkReader(open_store(intensity_spec(job).path))
+        # Whole parts at a time: one zarr read per array per part, not per scan.
+        ray_group = PartReader(open_store(raycast_spec(job).path))
+        int_group = PartReader(open_store(intensity_spec(job).path))
         sensor = job.require_target().sensor
         for i in range(job.n_scans):
             vs, poses = virtual_scan_of(ray_group, i)
@@ -245,40 +275,3 @@ def _images(sj: ShardJob, job: Job):
         T = T_out[i] if T_out is not None else np.eye(4)
         image, mask, sem, inst, points = scan_image(scan, job.dataset.sensor, T)
         yield image, mask, sem, inst, scan.frame, points if sj.role == "target" else None
-
-
-def target_for(
-    dataset: DatasetConfig,
-    mounting: dict | None,
-    stages: StageConfigs,
-    pose_corrected: bool,
-    return_keep=None,
-) -> Target:
-    """The virtual sensor for a target dataset: its sensor, mounted as ``raycast`` says.
-
-    Args:
-        dataset: the target dataset.
-        mounting: its mounting estimate (``poses.mounting_estimate``), or None.
-        stages: the stage parameters (raycast.target_height_m / target_tilt).
-        pose_corrected: the virtual-scan variant.
-        return_keep: (H, B) keep probability of the target's return model, or None.
-    """
-    cfg = stages.raycast
-    sensor = dataset.sensor
-    changes = {}
-    if cfg.target_height_m == "estimated":
-        changes["mounting_height_m"] = round(float(mounting["height_m"]), 4)
-    elif not isinstance(cfg.target_height_m, str):
-        changes["mounting_height_m"] = float(cfg.target_height_m)
-    if cfg.target_tilt == "estimated":
-        changes["roll_deg"] = round(float(mounting["roll_deg"]), 4)
-        changes["pitch_deg"] = round(float(mounting["pitch_deg"]), 4)
-    elif cfg.target_tilt == "level":
-        changes["roll_deg"] = changes["pitch_deg"] = 0.0
-    keep = None
-    if return_keep is not None:
-        # Rounded: the table enters the raycast key, which must not move with float noise.
-        keep = tuple(tuple(round(float(v), 4) for v in row) for row in np.asarray(return_keep))
-    return Target(
-        dataset.name, sensor.with_(**changes), pose_corrected, stages.pose.target_height_m, keep
-    )

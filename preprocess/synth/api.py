@@ -33,8 +33,9 @@ from adaptlps.preprocess.synth.writers import (
     SequenceInfo,
 )
 from adaptlps.shared.errors import ConfigError
+from adaptlps.shared.jsonio import to_jsonable
 from adaptlps.shared.sensors import PRESETS, SensorModel, load_sensor, sensor_from_table
-from adaptlps.shared.store import atomic_store, to_jsonable
+from adaptlps.shared.store import atomic_store
 
 GT_STORE = "groundtruth.zarr"
 MANIFEST = "synth.json"

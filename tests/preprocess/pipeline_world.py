@@ -190,7 +190,7 @@ default_pair = "a-to-b"
 cache_dir = "{out / "cache"}"
 shards_dir = "{out / "shards"}"
 workers = {workers}
-chunk_scans = {chunk}
+part_scans = {chunk}
 [datasets.a]
 format = "semantickitti"
 root = "{src}"

@@ -2,7 +2,17 @@ from pathlib import Path
 
 import pytest
 
-from adaptlps.preprocess.config import load_config, parse_config
+from adaptlps.preprocess.cache import canonical
+from adaptlps.preprocess.config import (
+    FORMATS,
+    LABEL_SPACES,
+    PoseConfig,
+    load_config,
+    parse_config,
+)
+from adaptlps.preprocess.datasets import READERS
+from adaptlps.shared import labels
+from adaptlps.shared.config import ConfigDeprecationWarning
 from adaptlps.shared.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[2]
@@ -132,3 +142,45 @@ def test_missing_file(tmp_path):
     bad.write_text("[run\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(bad)
+
+
+def test_errors_name_the_file(tmp_path):
+    path = tmp_path / "p.toml"
+    path.write_text('[run]\nworkers = "many"\n')
+    with pytest.raises(ConfigError, match=r"p\.toml: \[run\] workers must be an integer"):
+        load_config(path)
+    pair = {"source": "a", "target": "b", "raycast": {"surfel_scale": "x"}}
+    with pytest.raises(ConfigError, match=r"p\.toml: \[pairs\.ab\.raycast\] surfel_scale"):
+        parse_config(with_(pairs={"ab": pair}), path)
+
+
+def test_renamed_keys_keep_their_old_names_with_a_warning():
+    old = with_(run={"chunk_scans": 7}, pose={"target_height_m": 1.9})
+    with pytest.warns(ConfigDeprecationWarning) as caught:
+        cfg = parse_config(old)
+    messages = " | ".join(str(w.message) for w in caught)
+    assert "[run] chunk_scans is deprecated; call it part_scans" in messages
+    assert "[pose] target_height_m is deprecated; call it corrected_height_m" in messages
+    assert cfg.run.part_scans == 7 and cfg.stages.pose.corrected_height_m == 1.9
+    new = parse_config(with_(run={"part_scans": 7}, pose={"corrected_height_m": 1.9}))
+    assert new.run == cfg.run and new.stages == cfg.stages
+    # The raycast stage's target_height_m (the virtual sensor's mount height) is not renamed.
+    assert parse_config(with_(raycast={"target_height_m": 1.6})).stages.raycast.target_height_m
+    with pytest.raises(ConfigError, match="old name"):
+        parse_config(with_(run={"chunk_scans": 7, "part_scans": 7}))
+    with pytest.warns(DeprecationWarning):  # code that reads the old attribute still works
+        assert cfg.run.chunk_scans == 7 and cfg.stages.pose.target_height_m == 1.9
+
+
+def test_the_renamed_pose_height_keeps_its_cache_key():
+    # corrected_height_m is serialised as target_height_m: the pose key (and every key
+    # downstream of it) and the stores' parameters attrs stay as they were.
+    pose = canonical(PoseConfig(corrected_height_m=1.8))
+    assert '"target_height_m":1.8' in pose and "corrected_height_m" not in pose
+
+
+def test_formats_and_label_spaces_come_from_their_registries():
+    assert FORMATS == tuple(READERS) and LABEL_SPACES == tuple(labels.LABEL_SPACES)
+    data = with_(datasets={"a": {"format": "kitti", "root": "x", "sensor": "hdl64"}})
+    with pytest.raises(ConfigError, match=r"format must be one of \['semantickitti', 'nuscenes'"):
+        parse_config({k: v for k, v in data.items() if k not in ("pairs", "default_pair")})

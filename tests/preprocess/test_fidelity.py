@@ -5,10 +5,10 @@ from pipeline_world import SRC_FRAMES, config_text
 
 from adaptlps.preprocess import fidelity as F
 from adaptlps.preprocess.config import load_config
-from adaptlps.preprocess.runner import Pipeline, target_of
-from adaptlps.preprocess.stages.common import open_sequence
+from adaptlps.preprocess.runner import Pipeline, virtual_sensor
 from adaptlps.preprocess.stages.intensity import intensity_of, intensity_spec
 from adaptlps.preprocess.stages.raycast import raycast_spec, virtual_scan_of
+from adaptlps.preprocess.stages.scans import open_sequence
 from adaptlps.shared.labels import label_map
 from adaptlps.shared.sensors import preset
 from adaptlps.shared.store import open_store
@@ -77,7 +77,7 @@ def test_virtual_scans_beat_naive_reprojection_on_the_test_world(tmp_path, world
     p = Pipeline(cfg, progress=False)
     pair = cfg.pair()
     p.virtual_scans(pair)
-    job = p.jobs(cfg.dataset("a"), pair.stages)["train"][0].with_target(target_of(p, pair))
+    job = p.jobs(cfg.dataset("a"), pair.stages)["train"][0].with_target(virtual_sensor(p, pair))
     rays, inten = open_store(raycast_spec(job).path), open_store(intensity_spec(job).path)
     reader = open_sequence(cfg.dataset("a"), "00")
     lm = label_map("semantickitti")

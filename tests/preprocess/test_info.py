@@ -98,3 +98,17 @@ def test_info_usage_errors(real_data, args):
         args = ["--format", "semantickitti", str(real_data / "semantickitti"), *args]
     result = CliRunner().invoke(main, ["info", *args])
     assert result.exit_code == 2 and "Traceback" not in result.output
+
+
+def test_info_json_to_a_file_or_to_stdout(tiny_kitti, tmp_path):
+    args = ["info", "--format", "semantickitti", str(tiny_kitti.root)]
+    runner = CliRunner()
+    to_file = runner.invoke(main, [*args, "--json", str(tmp_path / "out" / "info.json")])
+    assert to_file.exit_code == 0, to_file.output
+    doc = json.loads((tmp_path / "out" / "info.json").read_text())
+    assert "00" in to_file.stdout and to_file.stdout == _info(*args[1:]).stdout  # the table
+    to_stdout = runner.invoke(main, [*args, "--json", "-"])
+    assert json.loads(to_stdout.stdout) == doc  # the JSON alone on stdout
+    assert to_stdout.stderr == ""
+    folder = runner.invoke(main, [*args, "--json", str(tmp_path)])
+    assert folder.exit_code == 2 and "is a folder" in folder.output

@@ -10,8 +10,9 @@ import zarr
 from pipeline_world import config_text
 
 from adaptlps.preprocess.config import load_config
-from adaptlps.preprocess.runner import Pipeline, SerialExecutor, _contiguous
-from adaptlps.preprocess.stages.raycast import run_raycast_chunks
+from adaptlps.preprocess.executor import SerialExecutor
+from adaptlps.preprocess.runner import Pipeline, _contiguous
+from adaptlps.preprocess.stages.raycast import run_raycast_parts
 from adaptlps.shared.errors import ConfigError, DataError
 from adaptlps.shared.sensors import preset
 from adaptlps.shared.store import TMP_MARK, find_shards, open_shards
@@ -98,7 +99,7 @@ def test_changed_parameter_recomputes_only_downstream(baseline, tmp_path, world_
     ][:]
     report = Pipeline(cfg, progress=False).virtual_scans(cfg.pair())
     assert report.computed["pose"] == report.computed["map"] == report.computed["mesh"] == 0
-    assert report.computed["raycast@b"] == 3 and report.computed["intensity@b"] == 3  # 3 chunks
+    assert report.computed["raycast@b"] == 3 and report.computed["intensity@b"] == 3  # 3 parts
     assert report.computed["shards"] == 1  # only the virtual store
     after = zarr.open_group(str(tmp_path / "shards/a-to-b/virtual-train.zarr"), mode="r")[
         "range_image"
@@ -119,18 +120,18 @@ class _TwoWorkers(SerialExecutor):
         return super().submit(fn, *args, **kwargs)
 
 
-def test_raycast_runs_of_consecutive_chunks_give_the_same_scans(baseline, tmp_path, world_roots):
+def test_raycast_tasks_of_consecutive_parts_give_the_same_scans(baseline, tmp_path, world_roots):
     cfg = copy_run(baseline, tmp_path, world_roots, "[raycast]\nsurfel_scale = 0.8\n")
     ex = _TwoWorkers()
     p = Pipeline(cfg, ex, progress=False)
     assert p.workers == 2
     report = p.virtual_scans(cfg.pair())
-    runs = [args for name, args in ex.calls if name == "_task" and args[0] is run_raycast_chunks]
-    # 3 chunks of one sequence, two workers: a run of 2 consecutive chunks and a run of 1.
-    assert [len(a[2]) for a in runs] == [2, 1] and runs[0][2][0][1] == runs[0][2][1][0]
-    assert report.computed["raycast@b"] == 3  # counted in chunks
+    batches = [a for name, a in ex.calls if name == "run_task" and a[0] is run_raycast_parts]
+    # 3 parts of one sequence, two workers: a task of 2 consecutive parts and a task of 1.
+    assert [len(a[2]) for a in batches] == [2, 1] and batches[0][2][0][1] == batches[0][2][1][0]
+    assert report.computed["raycast@b"] == 3  # counted in parts
     serial = copy_run(baseline, tmp_path / "serial", world_roots, "[raycast]\nsurfel_scale = 0.8\n")
-    Pipeline(serial, progress=False).virtual_scans(serial.pair())  # one chunk per task
+    Pipeline(serial, progress=False).virtual_scans(serial.pair())  # one part per task
     a, b = (
         zarr.open_group(str(root / "shards/a-to-b/virtual-train.zarr"), mode="r")["range_image"][:]
         for root in (tmp_path, tmp_path / "serial")

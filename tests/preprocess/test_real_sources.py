@@ -42,7 +42,7 @@ default_pair = "pandaset-to-kitti"
 cache_dir = "{out / "cache"}"
 shards_dir = "{out / "shards"}"
 workers = 1
-chunk_scans = 1
+part_scans = 1
 [datasets.kitti]
 format = "semantickitti"
 root = "{roots["kitti"]}"

@@ -14,7 +14,8 @@ import zarr
 from pipeline_world import config_text
 
 from adaptlps.preprocess.config import load_config
-from adaptlps.preprocess.runner import Pipeline, make_executor
+from adaptlps.preprocess.executor import make_executor
+from adaptlps.preprocess.runner import Pipeline
 from adaptlps.shared.store import TMP_MARK
 
 
@@ -63,7 +64,7 @@ def wait_for(pattern: Path, proc: subprocess.Popen, timeout: float = 120.0) -> b
 
 
 def test_interrupted_stage_resumes_to_identical_outputs(tmp_path, world_roots, monkeypatch):
-    """In-process: a stage dies after some of its chunks; the rerun reuses them and matches."""
+    """In-process: a stage dies after some of its parts; the rerun reuses them and matches."""
     from adaptlps.preprocess.stages import raycast
 
     ref = tmp_path / "ref"
@@ -85,7 +86,7 @@ def test_interrupted_stage_resumes_to_identical_outputs(tmp_path, world_roots, m
         def wrapped(group):
             calls.append(start)
             if len(calls) == 2:
-                raise KeyboardInterrupt  # killed while writing the second chunk
+                raise KeyboardInterrupt  # killed while writing the second part
             return compute(group)
 
         return wrapped
@@ -97,7 +98,7 @@ def test_interrupted_stage_resumes_to_identical_outputs(tmp_path, world_roots, m
     assert parts == ["000000-000005.zarr"] and not list(run.rglob(f"*{TMP_MARK}*"))
     monkeypatch.setattr(raycast, "_compute_part", real)
     report = Pipeline(cfg, progress=False).virtual_scans(cfg.pair())
-    assert report.computed["raycast@b"] == 2  # the finished chunk was reused
+    assert report.computed["raycast@b"] == 2  # the finished part was reused
     assert_same(arrays_and_attrs(ref / "cache"), arrays_and_attrs(run / "cache"))
     assert_same(arrays_and_attrs(ref / "shards"), arrays_and_attrs(run / "shards"))
 
@@ -126,7 +127,7 @@ def test_killed_runs_resume_to_identical_outputs(tmp_path, world_roots):
         "--no-progress",
     ]
     seq = run / "cache" / "a" / "00"
-    # Kill it twice, mid-stage (a chunk part done, the stage not), with SIGKILL to the group.
+    # Kill it twice, mid-stage (a part done, the stage not), with SIGKILL to the group.
     for marker in ("mesh.parts/*.zarr", "raycast@b.parts/*.zarr"):
         proc = subprocess.Popen(
             cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE

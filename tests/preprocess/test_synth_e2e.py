@@ -41,7 +41,7 @@ default_pair = "k-to-n"
 cache_dir = "{root / "cache"}"
 shards_dir = "{root / "shards"}"
 workers = 1
-chunk_scans = 4
+part_scans = 4
 [datasets.k]
 format = "semantickitti"
 root = "{root / "kitti"}"

@@ -57,6 +57,12 @@ def test_train_then_eval_prints_the_table_and_writes_json(shards_dir, tmp_path):
     data = json.loads((tmp_path / "m.json").read_text())
     assert data["calibration"] == "none" and data["metrics"]["scans"] == 4
     assert set(data["metrics"]["classes"]) >= {"car", "pedestrian", "manmade"}
+    # --json - (or a bare --json): the JSON alone on stdout, no table, no file.
+    for flag in (["--json", "-"], ["--json"]):
+        result = runner.invoke(eval_main, [str(out / "best.pt"), str(shards_dir), *flag])
+        assert result.exit_code == 0, result.output
+        assert json.loads(result.stdout)["metrics"]["PQ"] == data["metrics"]["PQ"]
+    assert not (out / "eval-target-val.json").exists()
 
 
 def test_errors_are_one_line_and_non_zero(shards_dir, tmp_path):

@@ -63,7 +63,7 @@ def test_unreadable_and_invalid_files(tmp_path):
         TrainConfig.load(tmp_path / "missing.toml")
     bad = tmp_path / "bad.toml"
     bad.write_text("epochs = = 3")
-    with pytest.raises(ConfigError, match="invalid TOML"):
+    with pytest.raises(ConfigError, match="not valid TOML"):
         TrainConfig.load(bad)
     bad.write_text('model = "huge"')
     with pytest.raises(ConfigError, match="unknown model preset"):

@@ -3,7 +3,7 @@
 import os
 
 from adaptlps.preprocess.datasets import open_reader
-from adaptlps.preprocess.stages.common import fingerprint_files
+from adaptlps.preprocess.stages.scans import fingerprint_files
 
 
 def _touch_later(path):

@@ -186,7 +186,7 @@ def test_unknown_scene(tiny_nuscenes):
 
 
 def _key(root, scene):
-    from adaptlps.preprocess.stages.common import fingerprint_files
+    from adaptlps.preprocess.stages.scans import fingerprint_files
 
     reader = open_reader("nuscenes", root, scene, labels=False)
     return fingerprint_files(str(root), scene, reader.input_files())
@@ -233,7 +233,7 @@ def test_fingerprint_ignores_other_files_and_sees_the_scenes(tiny_nuscenes):
 
 
 def test_fingerprint_of_a_missing_listed_file_is_defined(tmp_path):
-    from adaptlps.preprocess.stages.common import fingerprint_files
+    from adaptlps.preprocess.stages.scans import fingerprint_files
 
     a = tmp_path / "a.bin"
     a.write_bytes(b"1")
@@ -258,7 +258,7 @@ def test_pseudo_sequence_inputs(real_data):
 
 
 def test_lidarseg_without_instances_is_a_clear_error_in_the_map_stages(tiny_nuscenes):
-    from adaptlps.preprocess.stages.common import dynamic_mask
+    from adaptlps.preprocess.stages.scans import dynamic_mask
 
     scan = open_reader("nuscenes", tiny_nuscenes.root, "scene-0002")[1]  # lidarseg only, no boxes
     assert scan.semantic is not None and scan.instance is None and scan.moving is None

@@ -99,7 +99,7 @@ def test_real_nuscenes_keyframe_lowest_rings():
 
 def test_pipeline_estimates_the_target_model_and_can_switch_it_off(write_config):
     from adaptlps.preprocess.config import load_config
-    from adaptlps.preprocess.runner import Pipeline, target_of
+    from adaptlps.preprocess.runner import Pipeline, virtual_sensor
     from adaptlps.preprocess.stages.raycast import raycast_spec
 
     keys, targets = {}, {}
@@ -109,7 +109,7 @@ def test_pipeline_estimates_the_target_model_and_can_switch_it_off(write_config)
         )
         p = Pipeline(cfg, progress=False)
         pair = cfg.pair()
-        targets[mode] = target_of(p, pair)
+        targets[mode] = virtual_sensor(p, pair)
         job = p.jobs(cfg.dataset("a"), pair.stages)["train"][0].with_target(targets[mode])
         keys[mode] = raycast_spec(job).key
     keep = np.asarray(targets["estimated"].return_keep)
