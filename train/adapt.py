@@ -534,6 +534,7 @@ class Adapter(nn.Module):
             tgt_thing if masked else None,
             max_iter=self.cfg.ot_max_iter,
             tol=self.cfg.ot_tol,
+            reg_type=self.cfg.ot_reg_type,
         )
         for k, s in enumerate(self.scales):
             logs[f"ot_s{s}"] = float(result.per_scale[k])

@@ -35,6 +35,7 @@ METHODS = (NO_ADAPTER[0], *ADAPT_METHODS, NO_ADAPTER[1])
 SOURCES = ("auto", "virtual", "source")
 OPTIMIZERS = ("sgd", "adam", "adamw")
 SCHEDULES = ("step", "cosine")
+OT_REG_TYPES = ("entropy", "kl")  # the unbalanced OT entropy's reference measure
 OFFSETS = ("metric", "pixel")
 CENTER_LOSSES = ("focal", "bce", "mse")
 TARGET_BN = ("batch", "mixed", "domain")
@@ -106,6 +107,7 @@ class TrainConfig:
     ot_scale_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
     ot_reg: float = 0.1  # entropic regularisation of the Sinkhorn iterations
     ot_reg_m: float = 1.0  # marginal relaxation (unbalanced OT)
+    ot_reg_type: str = "entropy"  # entropy reference: "entropy" (all-ones) or "kl" (a b^T, Chizat)
     ot_max_samples: int = 1024  # samples per domain and scale (pairs share it evenly)
     ot_tol: float = 1e-4  # Sinkhorn stopping tolerance on the marginal conditions
     ot_max_iter: int = 1000
@@ -203,6 +205,7 @@ class TrainConfig:
         _check_choice("optimizer", self.optimizer, OPTIMIZERS)
         _check_choice("target_bn", self.target_bn, TARGET_BN)
         _check_choice("lr_schedule", self.lr_schedule, SCHEDULES)
+        _check_choice("ot_reg_type", self.ot_reg_type, OT_REG_TYPES)
         _check_choice("offsets", self.offsets, OFFSETS)
         _check_choice("center_loss", self.center_loss, CENTER_LOSSES)
         if self.imn_lr_scale <= 0:

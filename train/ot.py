@@ -46,6 +46,7 @@ from dataclasses import dataclass
 import torch
 
 from adaptlps.shared.errors import AdaptLPSError
+from adaptlps.train.config import OT_REG_TYPES
 
 __all__ = [
     "MSFSOTResult",
@@ -119,8 +120,9 @@ def sinkhorn_unbalanced(
     on_fail: str = "warn",
     threads: int | None = None,
     return_info: bool = False,
+    reg_type: str = "entropy",
 ) -> torch.Tensor | tuple[torch.Tensor, SinkhornInfo]:
-    """Entropic unbalanced OT plan (POT's ``sinkhorn_unbalanced`` with ``reg_type='entropy'``).
+    """Entropic unbalanced OT plan (POT's ``sinkhorn_unbalanced``, ``reg_type`` as there).
 
     Runs without gradient: the plan is a constant; differentiate ``sum(plan * cost)`` through the
     cost instead (the envelope theorem makes that the gradient of the OT cost's linear term).
@@ -148,6 +150,13 @@ def sinkhorn_unbalanced(
             barrier, and on a busy machine a barrier waits for a time slice (measured: exp of a
             4096-vector 1.6 ms on two threads against 4 us on one, with other jobs running).
         return_info: also return a :class:`SinkhornInfo`.
+        reg_type: the entropy term's reference measure: ``"entropy"`` the all-ones matrix
+            (sum P log P - P), ``"kl"`` the product of the masses, KL(P | a b^T), as in Chizat
+            et al. 2018. The latter is the same problem as the former with the cost
+            ``C_ij - reg (log a_i + log b_j)`` (the rest is a constant), which is how it is
+            solved; ``log_u``/``log_v`` of the info are then those of that shifted cost. With
+            uniform masses its plan keeps at most about the marginals' mass, where
+            ``"entropy"``'s grows with the sample count.
 
     Returns:
         The plan, (n, m) or (S, n, m) like ``cost`` (float16/bfloat16 inputs are solved in
@@ -165,6 +174,8 @@ def sinkhorn_unbalanced(
         raise ValueError(f"reg_m must be > 0, got {reg_m!r}")
     if on_fail not in ("warn", "raise", "ignore"):
         raise ValueError(f"on_fail must be warn, raise or ignore, got {on_fail!r}")
+    if reg_type not in OT_REG_TYPES:
+        raise ValueError(f"reg_type must be one of {OT_REG_TYPES}, got {reg_type!r}")
     a, b, cost = (torch.as_tensor(x) for x in (a, b, cost))
     unbatched = cost.dim() == 2
     if unbatched:
@@ -189,6 +200,8 @@ def sinkhorn_unbalanced(
         a = a.detach().to(dtype)
         b = b.detach().to(dtype)
         cost = cost.detach().to(dtype)
+        if reg_type == "kl":
+            cost = cost - reg * (_log_mass(a)[..., :, None] + _log_mass(b)[..., None, :])
         pool = _Threads(threads if cost.device.type == "cpu" else None)
         args = (float(reg), rho1, rho2, max_iter, tol, translate, absorb_tau, omega, pool)
         try:
@@ -225,6 +238,11 @@ def sinkhorn_unbalanced(
         plan = plan[0]
         info = dataclasses.replace(info, log_u=info.log_u[0], log_v=info.log_v[0])
     return (plan, info) if return_info else plan
+
+
+def _log_mass(x: torch.Tensor) -> torch.Tensor:
+    # log of the masses; 0 where a mass is 0 (padding: its plan row is 0 whatever its cost).
+    return torch.where(x > 0, x.clamp_min(torch.finfo(x.dtype).tiny).log(), 0.0)
 
 
 def _all_finite(x: torch.Tensor) -> bool:
@@ -545,6 +563,7 @@ def ms_fsot_loss(
     tgt_thing: Sequence[torch.Tensor] | None = None,
     max_iter: int = 1000,
     tol: float | None = None,
+    reg_type: str = "entropy",
 ) -> MSFSOTResult:
     """Multi-scale feature-space unbalanced OT loss (paper eq. 2's second term).
 
@@ -564,6 +583,7 @@ def ms_fsot_loss(
         tgt_thing: per scale (m_s,) bool.
         max_iter: solver iteration limit.
         tol: solver tolerance (default by dtype).
+        reg_type: the entropy term's reference measure (see :func:`sinkhorn_unbalanced`).
 
     Returns:
         An MSFSOTResult.
@@ -591,7 +611,16 @@ def ms_fsot_loss(
         a[k, :n] = 1.0 / n
         b[k, :m] = 1.0 / m
     plan, info = sinkhorn_unbalanced(
-        a, b, padded, reg, reg_m, max_iter=max_iter, tol=tol, return_info=True, on_fail="warn"
+        a,
+        b,
+        padded,
+        reg,
+        reg_m,
+        max_iter=max_iter,
+        tol=tol,
+        return_info=True,
+        on_fail="warn",
+        reg_type=reg_type,
     )
     total = torch.zeros((), device=device, dtype=dtype)
     for k, s in enumerate(live):

@@ -87,6 +87,37 @@ def test_not_pots_kl_problem():
     assert rel(ours.numpy(), kl) > 1e-2
 
 
+def test_kl_reference_is_pots_kl_problem():
+    # reg_type="kl": the entropy's reference is a b^T (Chizat et al.), POT's default.
+    a, b, cost = random_problem(7, 20, 30)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = ot.unbalanced.sinkhorn_unbalanced(
+            a, b, cost, 0.1, 1.0, reg_type="kl", numItermax=100000, stopThr=1e-14
+        )
+    ours = sinkhorn_unbalanced(
+        torch.tensor(a), torch.tensor(b), torch.tensor(cost), 0.1, 1.0, reg_type="kl"
+    )
+    assert rel(ours.numpy(), ref) < 1e-6
+
+
+def test_kl_reference_destroys_mass_where_entropy_creates_it():
+    # Uniform masses 1/n on costs near their mean (MS-FSOT divides by the mean): the all-ones
+    # reference adds mass as n grows; KL(P | a b^T) keeps the plan below the marginals' mass.
+    g = torch.Generator().manual_seed(0)
+    masses = {}
+    for n in (256, 1024):
+        cost = torch.rand(n, n, generator=g, dtype=torch.float64) * 2
+        a = torch.full((n,), 1.0 / n, dtype=torch.float64)
+        for kind in ("entropy", "kl"):
+            plan = sinkhorn_unbalanced(a, a, cost, 0.1, 1.0, reg_type=kind)
+            masses[kind, n] = plan.sum().item()
+    assert masses["entropy", 1024] > masses["entropy", 256] > 1.0
+    assert masses["kl", 256] < 1.0 and masses["kl", 1024] < 1.0
+    with pytest.raises(ValueError, match="reg_type"):
+        sinkhorn_unbalanced(a, a, cost, 0.1, 1.0, reg_type="l2")
+
+
 def test_batched_and_padded_equal_single_problems():
     problems = [random_problem(10 + k, n, m) for k, (n, m) in enumerate([(20, 30), (35, 12)])]
     n_max, m_max = 35, 30
