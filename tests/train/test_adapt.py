@@ -99,20 +99,32 @@ def test_adaptlps_logs_and_switches():
     for s in (4, 8, 16, 32):
         assert logs[f"ot_s{s}"] > 0 and logs[f"ot_n{s}"] > 0
     assert logs["ot_mass"] > 0
-    # Every ablation switch runs.
-    for changes in (
-        {"ias": False},
-        {"ias_curriculum": False},
-        {"imn": False},
-        {"ms_fsot": False, "imn": True},
-        {"ot_scales": (8, 32), "ot_scale_weights": (1.0, 0.5)},
-        {"semantic_only": True},
-    ):
-        _, model, adapter = setup("adaptlps", **changes)
+
+    # Every ablation switch does what it says.
+    def logs_of(**changes):
+        torch.manual_seed(0)
+        cfg, model, adapter = setup("adaptlps", **changes)
         loss, logs = run_step(model, adapter, progress=0.3)
         assert torch.isfinite(loss), changes
-        if changes.get("ms_fsot", True):
-            assert "ot" in logs, changes
+        return cfg, adapter, logs
+
+    cfg, _, base = logs_of()
+    counts = lambda logs: [logs[f"ot_n{s}"] for s in (4, 8, 16, 32)]  # noqa: E731
+    _, _, random = logs_of(ias=False)  # random samples fill the cap at every scale
+    assert counts(random) == [cfg.ot_max_samples] * 4 and counts(base) != counts(random)
+    _, _, full = logs_of(ias_curriculum=False)  # IAS at once, not 30% of the way
+    assert counts(full) == counts(base) and full["ot_s4"] != base["ot_s4"]
+    _, adapter, no_imn = logs_of(imn=False)
+    assert adapter.imn is None and "imn" not in no_imn and "imn" in base
+    image = torch.randn(1, 5, 8, 32)
+    assert adapter.prepare_target(image) is image
+    _, _, imn_only = logs_of(ms_fsot=False, imn=True)
+    assert set(imn_only) == {"imn"}
+    _, _, two = logs_of(ot_scales=(8, 32), ot_scale_weights=(1.0, 0.5))
+    assert {k for k in two if k.startswith("ot_s")} == {"ot_s8", "ot_s32"}
+    assert two["ot"] == pytest.approx(two["ot_s8"] + 0.5 * two["ot_s32"], rel=1e-5)
+    _, _, semantic = logs_of(semantic_only=True)  # class-based sampling, no instances
+    assert counts(semantic) != counts(base)
 
 
 def test_target_labels_are_never_read():

@@ -226,7 +226,12 @@ def test_oracle_and_raw_source_runs(shards_dir, tmp_path):
     oracle = train(
         _cfg(tmp_path / "oracle", method="oracle", epochs=1, steps_per_epoch=1), shards_dir
     )
-    assert oracle.history[-1]["target_val"]["PQ"] >= 0
+    assert oracle.history and "target_val" in oracle.history[-1]
+    # The oracle trains on the target's labelled scans and selects on them (the only method
+    # allowed to); the others select on source validation.
+    record = json.loads((tmp_path / "oracle" / "metrics.jsonl").read_text().splitlines()[-1])
+    assert record["select"]["metric"] == "target_val/PQ"
+    assert record["select"]["value"] == record["target_val"]["PQ"]
     state = load_checkpoint(tmp_path / "oracle" / "last.pt")
     assert [s["role"] for s in state["stores"] if s["split"] == "train"] == ["target"]
     raw = train(
@@ -234,6 +239,10 @@ def test_oracle_and_raw_source_runs(shards_dir, tmp_path):
         shards_dir,
     )
     # trained on 64-row source scans, evaluated on 32-row target scans (fully convolutional)
+    raw_cfg = config_of(load_checkpoint(tmp_path / "raw" / "last.pt"))
+    assert [s.role for s in select_stores(raw_cfg, shards_dir).train] == ["source"]
+    record = json.loads((tmp_path / "raw" / "metrics.jsonl").read_text().splitlines()[-1])
+    assert record["select"]["metric"] == "source_val/PQ"
     assert "target_val" in raw.history[-1] and set(raw.history[-1]["train"]) == {
         "ce",
         "lovasz",
