@@ -13,6 +13,23 @@
         the hdl64's 64 x 1900 rays), streamed through the map stage and written to a zarr store
         exactly as ``run_map`` does. Reports peak RSS: it should not grow with the scan count.
 
+    python benchmarks/bench_pipeline.py memory --world dense [--scans 4500]
+        The same trajectory at real density: hedges and tree crowns (volumes: every scan's
+        returns land at other depths inside them, so their voxels keep growing), parked cars
+        along both curbs (static instances, in the map), facades. Three fresh processes, as a
+        2-worker ``virtual-scans`` holds them: the map stage over every scan (one worker's
+        peak), then the ray-casting scene of the densest ``scene_block_m`` block of that map,
+        built and cast into the way a raycast worker does, twice in a row through the scene
+        cache (two neighbouring blocks: the peak of a block change), and the main process of a
+        ``virtual-scans`` run (``throughput``'s ``peak_rss_parent_mb``, measured there).
+        The sum of the worst concurrent pair of workers plus the main process is what a
+        2-worker run needs; the target is <= 12 GB.
+
+        Measured (2 cores, load 4.5-5.5): 4,500 scans, 3.6 km, 120k points a scan, 47.2 M
+        voxels in 124 tiles, map stage peak 1.49 GB; the densest block scene 10.5 M voxels,
+        20.9 M triangles, 3.97 GB at its peak through a block change (5.66 GB when the scene
+        cache built the new scene before evicting the old). 2 x 3.97 + 0.37 (main) = 8.3 GB.
+
 Numbers go to stdout (and --json FILE).
 """
 
@@ -229,8 +246,91 @@ def synthetic_scan(position: np.ndarray, heading: np.ndarray, rays: np.ndarray, 
     return pts.astype(np.float32), rng.random(len(pts), dtype=np.float32), sem
 
 
+def _face_hit(t, d, s, lo_hi, period, length, gaps=False):
+    """t where rays meet a face at ray parameter ``t`` (inf: behind or missed).
+
+    The face lies on a lattice along x (world position ``s`` + x): slots ``period`` apart,
+    ``length`` long, every fifth slot empty when ``gaps``; ``lo_hi`` bounds the coordinate the
+    face spans besides x ((axis, lo, hi)).
+    """
+    axis, lo, hi = lo_hi
+    with np.errstate(invalid="ignore"):
+        t = np.where(np.isfinite(t), t, -1.0)
+        x = s + t * d[:, 0]
+        c = t * d[:, axis]
+        slot = np.floor(x / period)
+        ok = (t > 0) & (x - slot * period < length) & (c >= lo) & (c <= hi)
+    if gaps:
+        ok &= (slot.astype(np.int64) * 7919) % 5 != 0
+    return np.where(ok, t, np.inf), slot
+
+
+def dense_scan(s: float, rays: np.ndarray, rng) -> tuple:
+    """Points of a dense street at distance ``s`` along the trajectory (road frame, x along it).
+
+    Ground (road, sidewalk beyond |y| > 4), facades 11-15 m either side, parked cars along both
+    curbs (a 4.4 m box every 6 m, a fifth of the slots empty; static instances), hedges in
+    front of the facades (40 m of every 50) and tree crowns over the sidewalks every 12 m.
+    Hedges and crowns are volumes: a ray entering one stops at an exponentially distributed
+    depth inside (foliage), so every scan puts its returns elsewhere in them, as real
+    vegetation does. Faces are intersected analytically, O(rays) per face.
+    """
+    d = rays
+    R = len(d)
+    off = 13.0 + 2.0 * np.sin(s / 37.0)
+    with np.errstate(divide="ignore"):
+        down = np.where(d[:, 2] < -1e-3, 1.0 / np.maximum(-d[:, 2], 1e-9), np.inf)
+        side = np.where(np.abs(d[:, 1]) > 1e-3, 1.0 / np.maximum(np.abs(d[:, 1]), 1e-9), np.inf)
+    t_g = 1.73 * down
+    t_w = off * side
+    t_w = np.where(t_w * d[:, 2] < 10.3, t_w, np.inf)
+    best = np.minimum(t_g, t_w)
+    sem = np.where(t_g <= t_w, 11, 15).astype(np.uint8)
+    inst = np.zeros(R, np.uint32)
+    # Parked cars (z -1.58..-0.25, |y| 4.6..6.4): the face towards the road and the roof.
+    t_side, slot = _face_hit(4.6 * side, d, s, (2, -1.58, -0.25), 6.0, 4.4, gaps=True)
+    t_roof, slot_r = _face_hit(0.25 * down, d, s, (1, -6.4, 6.4), 6.0, 4.4, gaps=True)
+    t_roof = np.where(np.abs(t_roof * d[:, 1]) >= 4.6, t_roof, np.inf)
+    roof = t_roof < t_side
+    t_car = np.where(roof, t_roof, t_side)
+    car = t_car < best
+    best = np.where(car, t_car, best)
+    sem[car] = 4
+    k = np.where(roof, slot_r, slot)[car].astype(np.int64)
+    inst[car] = (1000 + 2 * k + (d[car, 1] > 0)).astype(np.uint32)
+    # Hedges (z -1.73..-0.2, |y| from off - 2.2 to the facade): front face and top.
+    t_front, _ = _face_hit((off - 2.2) * side, d, s, (2, -1.73, -0.2), 50.0, 40.0)
+    t_top, _ = _face_hit(1.53 * down, d, s, (1, -off, off), 50.0, 40.0)
+    t_top = np.where(np.abs(t_top * d[:, 1]) >= off - 2.2, t_top, np.inf)
+    t_in = np.minimum(t_front, t_top)
+    # Tree crowns: spheres (r = 2.5 m, centre 2.5 m above the sensor) at |y| = off - 3.5, every
+    # 12 m: each ray tests the crowns of the slots around where it crosses their line.
+    for sign in (1.0, -1.0):
+        yc = sign * (off - 3.5)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_line = np.where(d[:, 1] * sign > 1e-3, yc / d[:, 1], np.nan)
+        slot = np.floor((s + t_line * d[:, 0] - 6.0) / 12.0)
+        for ds in (-1.0, 0.0, 1.0):
+            cx = (slot + ds) * 12.0 + 6.0 - s
+            b = d[:, 0] * cx + d[:, 1] * yc + d[:, 2] * 2.5
+            disc = b**2 - (cx**2 + yc**2 + 2.5**2 - 6.25)
+            with np.errstate(invalid="ignore"):
+                hit = (disc > 0) & (b > 0)
+            enter = np.where(hit, b - np.sqrt(np.where(hit, disc, 0.0)), np.inf)
+            t_in = np.minimum(t_in, enter)
+    t_v = t_in + rng.exponential(0.4, R)
+    veg = t_v < best
+    best = np.where(veg, t_v, best)
+    sem[veg] = 16
+    inst[veg] = 0
+    ok = best < 80.0
+    t = best[ok] + rng.normal(0, 0.02, ok.sum())
+    pts = (d[ok] * t[:, None]).astype(np.float32)
+    return pts, rng.random(len(pts), dtype=np.float32), sem[ok], inst[ok]
+
+
 def memory(args) -> dict:
-    """Runs in a fresh process: peak RSS is this process's."""
+    """Runs in a fresh process: peak RSS is this process's (the map stage's worker)."""
     import zarr
 
     from adaptlps.preprocess.config import MapConfig
@@ -239,6 +339,8 @@ def memory(args) -> dict:
 
     n = args.scans
     pos = kitti00_trajectory(n)
+    # Distance along the trajectory: what stays put in the dense world (cars, trees).
+    along = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pos[:, :2], axis=0), axis=1))]
     # A road frame per scan: heading along the trajectory, sensor 1.73 m up (points are
     # sensor-frame; the map frame is the trajectory's, with the road at z = -1.73 there).
     heading = np.gradient(pos[:, :2], axis=0)
@@ -247,6 +349,7 @@ def memory(args) -> dict:
     rays = sensor.ray_directions().reshape(-1, 3).astype(np.float64)
     rng = np.random.default_rng(0)
     cfg = MapConfig()
+    dense = args.world == "dense"
 
     def scans():
         for i in range(n):
@@ -254,23 +357,34 @@ def memory(args) -> dict:
             T = np.eye(4)
             T[:2, :2] = [[c, -s], [s, c]]
             T[:3, 3] = pos[i]
-            pts, inten, sem = synthetic_scan(pos[i], (1.0, 0.0), rays, rng)
-            yield StaticPoints(pts, inten, sem, np.zeros(len(pts), np.uint32), T)
+            if dense:
+                pts, inten, sem, inst = dense_scan(along[i], rays, rng)
+            else:
+                pts, inten, sem = synthetic_scan(pos[i], (1.0, 0.0), rays, rng)
+                inst = np.zeros(len(pts), np.uint32)
+            yield StaticPoints(pts, inten, sem, inst, T)
             if i % 500 == 0:
                 print(f"  scan {i}/{n}: peak RSS {peak_rss_mb():.0f} MB", flush=True)
 
-    tmp = Path(tempfile.mkdtemp(prefix="adaptlps-mem-"))
+    tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="adaptlps-mem-"))
+    tmp.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(tmp / "map.zarr", ignore_errors=True)
     try:
         t = time.perf_counter()
         group = zarr.open_group(str(tmp / "map.zarr"), mode="w")
-        stats = write_static_map(group, scans(), pos, pos[0], cfg, 1.0, tmp / "spill")
+        # As run_map: the source sensor's beam table sizes the surfels of sparse stretches.
+        stats = write_static_map(
+            group, scans(), pos, pos[0], cfg, 1.0, tmp / "spill", preset("hdl64")
+        )
         seconds = time.perf_counter() - t
         size = sum(f.stat().st_size for f in (tmp / "map.zarr").rglob("*") if f.is_file())
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if not args.keep:
+            shutil.rmtree(tmp, ignore_errors=True)
     return {
+        "world": args.world,
         "scans": n,
-        "trajectory_km": float(np.linalg.norm(np.diff(pos[:, :2], axis=0), axis=1).sum() / 1000),
+        "trajectory_km": float(along[-1] / 1000),
         "points_per_scan": stats["n_points"] / n,
         "voxels": stats["n_voxels"],
         "tiles": stats["n_tiles"],
@@ -280,7 +394,99 @@ def memory(args) -> dict:
         "scans_per_s": n / seconds,
         "store_mb": size / 2**20,
         "peak_rss_mb": peak_rss_mb(),
+        "cpu_count": os.cpu_count(),
+        "load_avg_1min": os.getloadavg()[0],
     }
+
+
+def current_rss_mb() -> float:
+    """This process's resident set now (not its peak)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def scene_memory(args) -> dict:
+    """A raycast worker's peak on the map ``memory --keep`` wrote: its densest block scenes.
+
+    Runs in a fresh process. The blocks are those of the trajectory (``scene_block``); the two
+    with the most voxels within reach that lie next to each other are built one after the
+    other through a ``SceneCache(1)`` (as ``_compute_part`` does when the trajectory crosses
+    into the next block), each cast into by one hdl32 scan (Embree builds its BVH at the
+    first cast).
+    """
+    import zarr
+
+    from adaptlps.preprocess.config import RaycastConfig
+    from adaptlps.preprocess.stages import raycast
+    from adaptlps.preprocess.stages.aggregate import StaticMap
+    from adaptlps.shared.sensors import preset
+
+    base_rss = current_rss_mb()
+    static_map = StaticMap(zarr.open_group(str(Path(args.keep) / "map.zarr"), mode="r"))
+    cfg = RaycastConfig()
+    sensor = preset("hdl32")
+    reach = sensor.max_range_m + cfg.surfel_max_m
+    pos = static_map.group["positions"][:]
+    blocks = sorted({raycast.scene_block(p, cfg.scene_block_m) for p in pos})
+    off = static_map._offset
+    sizes = {}
+    for b in blocks:
+        ids = raycast.tiles_for_block(static_map, b, cfg.scene_block_m, reach)
+        sizes[b] = int(sum(off[k + 1] - off[k] for k in ids))
+    # The densest block, and its densest neighbour on the trajectory.
+    first = max(sizes, key=sizes.get)
+    near = [b for b in sizes if b != first and max(abs(b[0] - first[0]), abs(b[1] - first[1])) == 1]
+    order = [first] + ([max(near, key=sizes.get)] if near else [])
+    cache = raycast.SceneCache(1)
+    dirs = sensor.ray_directions().reshape(-1, 3)
+    out = {"blocks": len(blocks), "load_avg_1min": os.getloadavg()[0]}
+    static = None
+    for k, b in enumerate(order):
+        ids = raycast.tiles_for_block(static_map, b, cfg.scene_block_m, reach)
+        t = time.perf_counter()
+
+        def build(ids=ids):
+            tiles = static_map.tiles(ids)
+            voxel_m = static_map.group.attrs["voxel_m"]
+            return raycast.StaticScene.from_tiles(tiles, cfg, voxel_m, ids)
+
+        static = None  # as _compute_part: no reference to the old scene while the cache evicts
+        static = cache.get(b, build)
+        centre = (np.array(b, float)) * cfg.scene_block_m
+        o = np.broadcast_to(np.r_[centre, 0.0].astype(np.float32), dirs.shape)
+        static.scene.cast(o, dirs)
+        out[f"block_{k}"] = {
+            "block": list(b),
+            "tiles": len(ids),
+            "voxels": sizes[b],
+            "triangles": int(static.scene.n_triangles),
+            "build_and_first_cast_s": time.perf_counter() - t,
+            "rss_after_mb": current_rss_mb(),
+            "peak_rss_mb": peak_rss_mb(),
+        }
+        print(f"  block {b}: {out[f'block_{k}']}", flush=True)
+    out["rss_before_mb"] = base_rss
+    out["peak_rss_mb"] = peak_rss_mb()
+    out["decoded_tiles_mb"] = (
+        sum(
+            sum(
+                np.asarray(getattr(t, f)).nbytes
+                for f in (
+                    "points",
+                    "normal",
+                    "intensity",
+                    "semantic",
+                    "instance",
+                    "count",
+                    "spacing",
+                    "gap",
+                )
+            )
+            for t in static_map._cache.values()
+        )
+        / 2**20
+    )
+    return out
 
 
 def main() -> None:
@@ -297,18 +503,52 @@ def main() -> None:
     m = sub.add_parser("memory")
     m.add_argument("--scans", type=int, default=4500)
     m.add_argument("--json", default=None)
-    m.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    m.add_argument("--world", choices=("corridor", "dense"), default="corridor")
+    m.add_argument("--keep", default=None, help="folder to keep the map in (dense: a temp one)")
+    m.add_argument("--parent-mb", type=float, default=None, help="main process peak to add")
+    m.add_argument("--child", choices=("map", "scene"), default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args.what == "memory" and not args.child:
-        # A fresh process, so the peak RSS is the map stage's alone.
-        cmd = [sys.executable, __file__, "memory", "--scans", str(args.scans), "--child"] + (
-            ["--json", args.json] if args.json else []
-        )
-        sys.exit(subprocess.call(cmd))
-    result = throughput(args) if args.what == "throughput" else memory(args)
+    if args.what == "memory" and args.child is None:
+        result = memory_parent(args)
+    elif args.what == "memory":
+        result = memory(args) if args.child == "map" else scene_memory(args)
+    else:
+        result = throughput(args)
     print(json.dumps(result, indent=2))
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+
+
+def memory_parent(args) -> dict:
+    """The memory phases, each in a fresh process (its peak RSS is that phase's alone)."""
+
+    def child(phase: str, keep: str | None) -> dict:
+        folder = Path(tempfile.mkdtemp(prefix="adaptlps-mem-json-"))
+        try:
+            cmd = [sys.executable, __file__, "memory", "--scans", str(args.scans)]
+            cmd += ["--world", args.world, "--child", phase, "--json", str(folder / "r.json")]
+            cmd += ["--keep", keep] if keep else []
+            subprocess.check_call(cmd, stdout=sys.stderr)
+            return json.loads((folder / "r.json").read_text())
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
+
+    if args.world == "corridor" and not args.keep:
+        return child("map", None)
+    keep = args.keep or tempfile.mkdtemp(prefix="adaptlps-mem-map-")
+    try:
+        result = {"map_stage": child("map", keep), "raycast_scene": child("scene", keep)}
+    finally:
+        if not args.keep:
+            shutil.rmtree(keep, ignore_errors=True)
+    worker = max(result["map_stage"]["peak_rss_mb"], result["raycast_scene"]["peak_rss_mb"])
+    # Two workers, the worst one twice (one may map a sequence while the other ray casts the
+    # densest block of another), plus the main process (measured by ``throughput``).
+    result["two_workers_worst_mb"] = 2 * worker
+    if args.parent_mb:
+        result["main_process_mb"] = args.parent_mb
+        result["total_mb"] = 2 * worker + args.parent_mb
+    return result
 
 
 if __name__ == "__main__":

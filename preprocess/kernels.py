@@ -359,6 +359,45 @@ def nearest_per_pixel(rows, cols, ranges, H, W):
 # --- voxel-neighbourhood normals -----------------------------------------------------------------
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _first_at_or_above(ijk, lo, hi, z):
+    """The first j in [lo, hi) with ijk[j, 2] >= z (hi: none); the column is sorted by iz.
+
+    A binary search: a facade's column holds ~100 voxels, and scanning each neighbouring
+    column from its bottom to the neighbourhood's was most of ``voxel_normals``' time there.
+    The same voxels are then visited in the same order, so every sum is unchanged.
+    """
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if ijk[mid, 2] < z:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sector8(a, b):
+    """``int((arctan2(b, a) + pi) * 4 / pi) % 8``, the 45-degree sector of (a, b), exactly.
+
+    From the signs of a and b and whether |b| < |a| (no arctangent: it was a third of
+    ``voxel_normals``). Within 1e-9 (relative) of a sector boundary, where the rounding of the
+    arctangent decides, the arctangent itself: the two agree everywhere else, since its error
+    (a few ulp, ~1e-15 rad) is far below that margin.
+    """
+    aa, ab = abs(a), abs(b)
+    tol = 1e-9 * max(aa, ab)
+    if aa <= tol or ab <= tol or abs(aa - ab) <= tol:
+        return int((np.arctan2(b, a) + np.pi) * (4.0 / np.pi)) % 8
+    if b < 0.0:
+        if a < 0.0:
+            return 0 if ab < aa else 1
+        return 2 if ab > aa else 3
+    if a > 0.0:
+        return 4 if ab < aa else 5
+    return 6 if ab > aa else 7
+
+
 @numba.njit(cache=True, nogil=True)
 def voxel_normals(ijk, pts, min_neighbours, max_radius, linear_ratio=0.05):
     """PCA normal, neighbour spacing and covering gap of every voxel from the voxels around it.
@@ -439,7 +478,8 @@ def voxel_normals(ijk, pts, min_neighbours, max_radius, linear_ratio=0.05):
                 near[k] = np.inf
             for cx in range(max(ix - r, 0), min(ix + r, nx - 1) + 1):
                 for cy in range(max(iy - r, 0), min(iy + r, ny - 1) + 1):
-                    for j in range(start[cx, cy], stop[cx, cy]):
+                    j0 = _first_at_or_above(ijk, start[cx, cy], stop[cx, cy], iz - r)
+                    for j in range(j0, stop[cx, cy]):
                         dzc = ijk[j, 2] - iz
                         if dzc < -r:
                             continue
@@ -512,7 +552,8 @@ def voxel_normals(ijk, pts, min_neighbours, max_radius, linear_ratio=0.05):
             sector[k] = np.inf
         for cx in range(max(ix - rr, 0), min(ix + rr, nx - 1) + 1):
             for cy in range(max(iy - rr, 0), min(iy + rr, ny - 1) + 1):
-                for j in range(start[cx, cy], stop[cx, cy]):
+                j0 = _first_at_or_above(ijk, start[cx, cy], stop[cx, cy], iz - rr)
+                for j in range(j0, stop[cx, cy]):
                     dzc = ijk[j, 2] - iz
                     if dzc < -rr:
                         continue
@@ -525,7 +566,7 @@ def voxel_normals(ijk, pts, min_neighbours, max_radius, linear_ratio=0.05):
                     z = pts[j, 2] - pts[i, 2]
                     a = x * ux + y * uy + z * uz
                     b = x * wx + y * wy + z * wz
-                    k = int((np.arctan2(b, a) + np.pi) * (4.0 / np.pi)) % 8
+                    k = _sector8(a, b)
                     d = np.sqrt(x * x + y * y + z * z)
                     if d < sector[k]:
                         sector[k] = d

@@ -452,6 +452,8 @@ TILE_FIELDS = (
     ("gap", np.float32, None),
 )
 _ROWS_PER_CHUNK = 1 << 17
+# Most voxels ``StaticMap.tiles`` reads at once (~45 MB over every tile field).
+READ_VOXELS = 1 << 20
 
 
 def write_static_map(
@@ -537,7 +539,7 @@ def run_map(job: Job) -> StageOutput:
     space = job.dataset.label_space
 
     def scans():
-        reader = job.reader()
+        reader = job.reader(rings=False)
         for i, scan in iter_scans(reader, 0, job.n_scans, job.dataset.name, job.sequence):
             static = ~dynamic_mask(scan, cfg.dynamic, space)
             yield StaticPoints(
@@ -597,13 +599,41 @@ class StaticMap:
 
     def tile(self, k: int) -> MapTile:
         """Tile number ``k`` (in storage order)."""
-        if k in self._cache:
+        return self.tiles([k])[0]
+
+    def tiles(self, ids) -> list[MapTile]:
+        """Tiles ``ids`` (storage order numbers), in that order.
+
+        Consecutive tiles not decoded yet are read together, one zarr read per array for up
+        to ``READ_VOXELS`` voxels: read one by one, each tile decoded its chunks again (a
+        chunk holds 131k voxels, a tile of a single scan ~70k), and a block scene's 20-odd
+        tiles took a tenth of a second each.
+        """
+        ids = [int(k) for k in ids]
+        out = {k: self._cache[k] for k in ids if k in self._cache}
+        todo = sorted(set(ids) - set(out))
+        runs: list[list[int]] = []
+        for k in todo:
+            if (
+                runs
+                and runs[-1][-1] == k - 1
+                and int(self._offset[k + 1] - self._offset[runs[-1][0]]) <= READ_VOXELS
+            ):
+                runs[-1].append(k)
+            else:
+                runs.append([k])
+        for run in runs:
+            a, b = int(self._offset[run[0]]), int(self._offset[run[-1] + 1])
+            data = [self.group[name][a:b] for name, _, _ in TILE_FIELDS]
+            for k in run:
+                lo, hi = int(self._offset[k]) - a, int(self._offset[k + 1]) - a
+                ij = (int(self._ij[k, 0]), int(self._ij[k, 1]))
+                # Copies: a cached tile must not keep its whole run's arrays alive.
+                one = len(run) == 1
+                out[k] = MapTile(ij, *(x if one else x[lo:hi].copy() for x in data))
+        for k in ids:
+            self._cache[k] = out[k]
             self._cache.move_to_end(k)
-            return self._cache[k]
-        a, b = int(self._offset[k]), int(self._offset[k + 1])
-        ij = (int(self._ij[k, 0]), int(self._ij[k, 1]))
-        tile = MapTile(ij, *(self.group[name][a:b] for name, _, _ in TILE_FIELDS))
-        self._cache[k] = tile
-        while len(self._cache) > self.cache_tiles:
-            self._cache.popitem(last=False)
-        return tile
+            while len(self._cache) > self.cache_tiles:
+                self._cache.popitem(last=False)
+        return [out[k] for k in ids]

@@ -142,11 +142,12 @@ def _compute_part(job: Job, start: int, stop: int):
         # The raycast part of these scans (from its part store if not assembled yet).
         rays_part = part_arrays(raycast_spec(job), start, stop)
         meshes = PartReader(open_store(mesh_spec(job).path))
-        reader = job.reader()
+        # Points and intensities only: no labels, no rings (the mesh stage checked the labels).
+        reader = job.reader(labels=False, rings=False)
         out = np.zeros((stop - start, H, W), np.float32)
         frames = []
         for k, (i, scan) in enumerate(
-            iter_scans(reader, start, stop, job.dataset.name, job.sequence)
+            iter_scans(reader, start, stop, job.dataset.name, job.sequence, labels=False)
         ):
             j = i - start
             rng = rays_part["range"][j].reshape(-1)

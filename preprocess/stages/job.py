@@ -173,16 +173,18 @@ class Job:
         """A copy for the virtual-scan stages rendered with ``target``."""
         return replace(self, target=target)
 
-    def reader(self, labels: bool = True, require_poses: bool = True):
+    def reader(self, labels: bool = True, require_poses: bool = True, rings: bool = True):
         """Open the sequence; errors name the dataset and sequence.
 
         Args:
             labels: read the label files.
             require_poses: refuse a sequence without pose files (the map needs poses; pose
                 correction and target shards work scan by scan without them).
+            rings: recover the scans' rings (``scans.open_sequence``); stages that do not read
+                ``scan.ring`` pass False.
         """
         return open_sequence(
-            self.dataset, self.sequence, labels=labels, require_poses=require_poses
+            self.dataset, self.sequence, labels=labels, require_poses=require_poses, rings=rings
         )
 
     def require_target(self) -> VirtualSensor:

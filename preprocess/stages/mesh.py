@@ -236,7 +236,7 @@ def mesh_spec(job: Job) -> StageSpec:
 
 def _compute_part(job: Job, start: int, stop: int):
     def compute(group: zarr.Group):
-        reader = job.reader()
+        reader = job.reader(rings=False)
         meshes, frames = [], []
         for _, scan in iter_scans(reader, start, stop, job.dataset.name, job.sequence):
             dyn = dynamic_mask(scan, job.stages.map.dynamic, job.dataset.label_space)

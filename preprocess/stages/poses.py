@@ -213,7 +213,7 @@ def pose_spec(job: Job) -> StageSpec:
 def _compute_part(job: Job, start: int, stop: int):
     def compute(group: zarr.Group):
         cfg = job.stages.pose
-        reader = job.reader(labels=False, require_poses=False)
+        reader = job.reader(labels=False, require_poses=False, rings=False)
         rows = []
         for _, scan in iter_scans(
             reader, start, stop, job.dataset.name, job.sequence, labels=False

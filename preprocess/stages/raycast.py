@@ -412,10 +412,13 @@ class SceneCache:
         if key in self._scenes:
             self._scenes.move_to_end(key)
             return self._scenes[key]
+        # Evict before building: a block scene takes up to a few GB, and building the new one
+        # while the old one is still held doubled a worker's peak. (The caller must not hold
+        # the old scene either: ``_compute_part`` drops its reference before asking.)
+        while self._scenes and len(self._scenes) >= self.max_tiles:
+            self._scenes.popitem(last=False)
         scene = build()
         self._scenes[key] = scene
-        while len(self._scenes) > self.max_tiles:
-            self._scenes.popitem(last=False)
         return scene
 
     def clear(self) -> None:
@@ -540,9 +543,10 @@ def _compute_part(job: Job, start: int, stop: int):
                     static_map, block, cfg.scene_block_m, sensor.max_range_m + cfg.surfel_max_m
                 )
                 return StaticScene.from_tiles(
-                    [static_map.tile(t) for t in ids], cfg, voxel_m, ids, job.dataset.label_space
+                    static_map.tiles(ids), cfg, voxel_m, ids, job.dataset.label_space
                 )
 
+            static = None  # no reference to the previous scene while the cache may evict it
             static = _SCENES.get((map_key, cfg, sensor.max_range_m, block), build)
             vs = raycast_scan(static, meshes_of_scan(meshes, i), sensor, T_mv, T_ms, cfg.backend)
             if keep is not None:

@@ -30,13 +30,37 @@ def where(dataset: str, sequence: str, frame: int | None = None) -> str:
     return f"{dataset}/{sequence}" + (f"/frame {frame}" if frame is not None else "")
 
 
-def open_sequence(dataset: DatasetConfig, sequence: str, labels: bool = True, require_poses=True):
-    """Open a sequence's reader; reader errors are re-raised naming dataset and sequence."""
+# Reader options that skip recovering each scan's rings, for the readers where that costs:
+# SemanticKITTI unfolds the stored point order (~13-25 ms a 120k-point scan, more than reading
+# the files). Rings only decide the pixels of a scan's own range image (the shard stores and
+# the return model); the pose, map, mesh and intensity stages never read them.
+_NO_RINGS = {"semantickitti": {"unfold_rings": False}}
+
+
+def open_sequence(
+    dataset: DatasetConfig,
+    sequence: str,
+    labels: bool = True,
+    require_poses: bool = True,
+    rings: bool = True,
+):
+    """Open a sequence's reader; reader errors are re-raised naming dataset and sequence.
+
+    Args:
+        dataset: the dataset's configuration.
+        sequence: the sequence name.
+        labels: read the label files.
+        require_poses: refuse a sequence without pose files.
+        rings: give scans their ``ring`` where the reader recovers it; False may leave it None
+            (faster; for stages that do not read it).
+    """
     from adaptlps.preprocess.datasets import open_reader
 
     options = {"label_space": dataset.label_space, **dataset.options}
     options.setdefault("require_poses", require_poses)
     options["labels"] = labels
+    if not rings:
+        options.update(_NO_RINGS.get(dataset.format, {}))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

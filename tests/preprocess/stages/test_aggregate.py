@@ -118,3 +118,44 @@ def test_tile_cover_is_a_disc():
     cover = tile_cover(np.array([[5.0, 5.0]]), 12.0, 10.0)[0]
     assert {tuple(t) for t in cover} >= {(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)}
     assert (2, 2) not in {tuple(t) for t in cover}  # its nearest corner is 21 m away
+
+
+def test_static_map_tiles_read_together_equal_tiles_read_alone(tmp_path, monkeypatch):
+    import zarr
+
+    from adaptlps.preprocess.stages import aggregate
+    from adaptlps.preprocess.stages.aggregate import TILE_FIELDS, StaticMap, write_static_map
+
+    cfg = MapConfig(tile_m=10.0, max_range_m=15.0)
+    xs = np.arange(0.0, 60.0, 5.0)
+    positions = np.c_[xs, np.zeros((len(xs), 2))]
+    group = zarr.open_group(str(tmp_path / "map.zarr"), mode="w")
+    scans = [plane_scan(x, n=4000, seed=int(x)) for x in xs]
+    write_static_map(group, scans, positions, positions[0], cfg, 0.0, tmp_path / "spill")
+    alone = StaticMap(group)
+    n = len(alone.tile_ij)
+    assert n > 4
+    # Runs of consecutive tiles are split at READ_VOXELS: make that happen here too.
+    monkeypatch.setattr(aggregate, "READ_VOXELS", int(np.diff(alone._offset).max()) + 1)
+    ids = [n - 1, 0, 1, 2, 2, n - 2]
+    together = StaticMap(group, cache_tiles=3).tiles(ids)
+    for k, tile in zip(ids, together, strict=True):
+        a, b = int(alone._offset[k]), int(alone._offset[k + 1])
+        assert tile.ij == tuple(int(v) for v in alone.tile_ij[k])
+        for name, _, _ in TILE_FIELDS:
+            np.testing.assert_array_equal(getattr(tile, name), group[name][a:b])
+
+
+def test_sector8_is_the_arctangent_sector():
+    from adaptlps.preprocess.kernels import _sector8
+
+    rng = np.random.default_rng(0)
+    ab = rng.normal(size=(20000, 2))
+    # Sector boundaries: axes, diagonals, zeros, and points within rounding of them.
+    edge = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    edge = np.r_[edge, -edge, [[0.0, 0.0], [1.0, 1.0 + 1e-15], [-1e-300, 1.0], [-2.0, -0.0]]]
+    ab = np.r_[ab, edge, edge * 1e-7, edge + rng.normal(scale=1e-12, size=edge.shape)]
+    want = ((np.arctan2(ab[:, 1], ab[:, 0]) + np.pi) * (4.0 / np.pi)).astype(np.int64) % 8
+    got = np.array([_sector8.py_func(a, b) for a, b in ab])
+    np.testing.assert_array_equal(got, want)
+    assert set(got[:20000]) == set(range(8))

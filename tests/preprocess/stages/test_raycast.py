@@ -5,6 +5,7 @@ from adaptlps.preprocess.config import RaycastConfig
 from adaptlps.preprocess.stages.aggregate import MapTile
 from adaptlps.preprocess.stages.mesh import DynamicMeshes
 from adaptlps.preprocess.stages.raycast import (
+    SceneCache,
     StaticScene,
     build_scene,
     raycast_scan,
@@ -145,3 +146,22 @@ def test_backends_agree_on_a_random_scene():
     assert np.array_equal(a[1], b[1])
     hit = a[1] >= 0
     assert np.allclose(a[0][hit], b[0][hit], rtol=1e-5)
+
+
+def test_scene_cache_evicts_before_it_builds():
+    # A block scene takes GBs: the old one must be gone before the new one is built.
+    cache = SceneCache(1)
+    alive = []
+
+    def build(name):
+        def make():
+            assert len(cache._scenes) == 0, "the old scene is still cached while building"
+            alive.append(name)
+            return name
+
+        return make
+
+    assert cache.get("a", build("a")) == "a"
+    assert cache.get("a", build("x")) == "a"  # a hit builds nothing
+    assert cache.get("b", build("b")) == "b"
+    assert alive == ["a", "b"] and list(cache._scenes) == ["b"]
