@@ -214,6 +214,9 @@ class MeshConfig:
             raise ConfigError("[mesh] min_points must be at least 3 (a triangle)")
 
 
+RETURN_MODELS = ("estimated", "ego", "off")  # [raycast] return_model
+
+
 @dataclass(frozen=True)
 class RaycastConfig:
     """Ray casting of the target sensor into the static map (surfels) and dynamic meshes.
@@ -238,7 +241,8 @@ class RaycastConfig:
             scene for the whole sequence instead.
         return_model: "estimated": drop virtual returns where the target sensor does not
             return (its ego body, dark road), with the per-pixel keep probability estimated
-            from the target's training scans (``stages.returns``); "off": ideal virtual scans.
+            from the target's training scans (``stages.returns``); "ego": drop only where the
+            target (nearly) never returns, its ego-body hole; "off": ideal virtual scans.
         return_model_bins: column bins of the return model (per row).
         return_model_scans: the target scans it is estimated from (at most; evenly spaced).
         seed: the return model's draws; scan ``frame`` uses ``(seed, frame)``.
@@ -261,7 +265,7 @@ class RaycastConfig:
 
     def __post_init__(self):
         _choice("raycast", "backend", self.backend, ("open3d", "embreex"))
-        _choice("raycast", "return_model", self.return_model, ("estimated", "off"))
+        _choice("raycast", "return_model", self.return_model, RETURN_MODELS)
         _positive(
             "raycast",
             return_model_bins=self.return_model_bins,

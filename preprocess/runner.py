@@ -371,7 +371,8 @@ class Pipeline:
                 cfg.return_model_bins,
                 cfg.return_model_scans,
             )
-        return self._returns[key]
+        keep = self._returns[key]
+        return returns.ego_hole(keep) if cfg.return_model == "ego" else keep
 
     def virtual_scans(self, pair: PairConfig) -> Report:
         """Virtual, target and source shards for a pair (every stage they need)."""

@@ -14,8 +14,14 @@ second belongs in the model:
 - the other rows' surface probability is the scene's, which the target's scans cannot tell
   apart from the sensor's: keep = 1 (their misses come from the virtual scene itself).
 
-Pure functions over arrays (``return_counts``, ``keep_probability``, ``apply_return_model``) and
-one thin wrapper over a dataset's readers (``estimate_return_model``).
+The ``ego`` mode (``[raycast] return_model = "ego"``) keeps only the sure part of the model: the
+bins that (nearly) never return, where the target's own vehicle blocks the beams, drop every
+virtual return; every other return is kept (``ego_hole``). It removes the ego-body hole without
+the random drops of dark road.
+
+Pure functions over arrays (``return_counts``, ``keep_probability``, ``ego_hole``,
+``apply_return_model``) and one thin wrapper over a dataset's readers
+(``estimate_return_model``).
 """
 
 from __future__ import annotations
@@ -73,6 +79,23 @@ def keep_probability(
     p = counts / (n_scans * per_bin[None, :])
     keep = np.where(ground_rows(sensor)[:, None], p, 1.0)
     return np.clip(keep, 0.0, 1.0)
+
+
+# A bin that returns in fewer of the target's scans than this is taken as blocked (ego body).
+EGO_HOLE_BELOW = 0.05
+
+
+def ego_hole(keep: np.ndarray, below: float = EGO_HOLE_BELOW) -> np.ndarray:
+    """The return model reduced to the ego-body hole: keep 0 where ``keep < below``, else 1.
+
+    Args:
+        keep: (H, B) keep probability (``keep_probability``).
+        below: bins returning less often are blocked.
+
+    Returns:
+        (H, B) float64 of 0 and 1.
+    """
+    return np.where(np.asarray(keep, np.float64) < below, 0.0, 1.0)
 
 
 def apply_return_model(vs, keep: np.ndarray, seed: int, frame: int):

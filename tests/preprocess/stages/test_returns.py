@@ -10,6 +10,7 @@ from adaptlps.preprocess.stages.raycast import VirtualScan
 from adaptlps.preprocess.stages.returns import (
     apply_return_model,
     column_bins,
+    ego_hole,
     ground_rows,
     keep_probability,
     masks_of,
@@ -49,6 +50,22 @@ def test_counts_and_keep_probability_known_answer():
     np.testing.assert_allclose(keep[0], 1.0)  # above the horizon: the scene's misses
     assert ground_rows(sensor)[-1] and not ground_rows(sensor)[0]
     np.testing.assert_allclose(keep_probability(counts, 0, sensor, 4), 1.0)
+
+
+def test_ego_hole_drops_only_the_blocked_bins():
+    sensor = preset("hdl32")
+    H, W = sensor.shape
+    rng = np.random.default_rng(0)
+    masks = rng.random((20, H, W)) < 0.6  # dark road: 60% of returns everywhere...
+    masks[:, -1, : W // 4] = False  # ...but the ego body blocks the lowest ring's first quarter
+    counts = sum(return_counts(m, 4) for m in masks)
+    keep = keep_probability(counts, len(masks), sensor, 4)
+    hole = ego_hole(keep)
+    assert set(np.unique(hole)) == {0.0, 1.0}
+    np.testing.assert_array_equal(hole[-1], [0, 1, 1, 1])
+    assert hole[:-1].min() == 1.0  # partial returns are kept whole
+    kept = apply_return_model(full_virtual(sensor), hole, seed=0, frame=3)
+    assert not kept.mask[-1, : W // 4].any() and kept.mask[:-1].all()
 
 
 def test_column_bins_are_equal_and_cover_the_image():
@@ -103,7 +120,7 @@ def test_pipeline_estimates_the_target_model_and_can_switch_it_off(write_config)
     from adaptlps.preprocess.stages.raycast import raycast_spec
 
     keys, targets = {}, {}
-    for mode in ("estimated", "off"):
+    for mode in ("estimated", "ego", "off"):
         cfg = load_config(
             write_config(f'[raycast]\nreturn_model = "{mode}"\n', name=f"{mode}.toml")
         )
@@ -115,4 +132,6 @@ def test_pipeline_estimates_the_target_model_and_can_switch_it_off(write_config)
     keep = np.asarray(targets["estimated"].return_keep)
     assert keep.shape == (32, 64) and np.all((keep >= 0) & (keep <= 1))
     assert targets["off"].return_keep is None
-    assert keys["estimated"] != keys["off"]
+    assert len(set(keys.values())) == 3
+    ego = np.asarray(targets["ego"].return_keep)
+    np.testing.assert_array_equal(ego, np.where(keep < 0.05, 0.0, 1.0))
