@@ -170,7 +170,7 @@ def stage_cpu(cfg, n_virtual: int) -> dict:
     src_jobs = [j for js in p.jobs(cfg.dataset(pair.source), pair.stages).values() for j in js]
     tgt_jobs = [j for js in p.jobs(cfg.dataset(pair.target), pair.stages).values() for j in js]
     target = virtual_sensor(p, pair)
-    vjobs = [j.with_target(target) for j in src_jobs]
+    vjobs = [j.with_virtual_sensor(target) for j in src_jobs]
     out = {}
 
     def timed(name, fn, jobs, spec_fn, n):

@@ -57,7 +57,7 @@ def main() -> None:
         for fn in (poses.run_pose, aggregate.run_map, mesh.run_mesh):
             fn(job)
         target = virtual_sensor(p, pair)
-        vjob = job.with_target(target)
+        vjob = job.with_virtual_sensor(target)
         sensor = target.sensor
         static_map = aggregate.StaticMap(open_store(aggregate.map_spec(job).path))
         pose = open_store(poses.pose_spec(job).path)

@@ -444,7 +444,7 @@ def evaluate_pair(
     T_dw = gt["T_dataset_world"][:]
     for jobs in pipeline.jobs(src, pair.stages).values():
         for job in jobs:
-            job = job.with_target(target)
+            job = job.with_virtual_sensor(target)
             rg = PartReader(open_store(raycast_spec(job).path))
             ig = PartReader(open_store(intensity_spec(job).path))
             reader = open_sequence(src, job.sequence)

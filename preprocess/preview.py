@@ -175,7 +175,7 @@ def preview_pair(
     job = next((j for j in jobs if j.sequence == sequence), None) if sequence else jobs[0]
     if job is None:
         raise DataError(f"dataset {src.name!r}", f"no sequence {sequence!r}")
-    job = job.with_target(target)
+    job = job.with_virtual_sensor(target)
     tgt_jobs = [j for js in pipeline.jobs(tgt, pair.stages).values() for j in js]
     rays, inten = open_store(raycast_spec(job).path), open_store(intensity_spec(job).path)
     reader = open_sequence(src, job.sequence)

@@ -171,7 +171,7 @@ class Pipeline:
         """
         deps = set()
         for up in stage.upstream:
-            if up.per_target and job.target is None:
+            if up.per_target and job.virtual_sensor is None:
                 continue
             if up in stage.part_upstream:
                 deps |= {self.task_of.get(k, k) for k in (task_key(up, job, a) for a, _ in parts)}
@@ -396,7 +396,7 @@ class Pipeline:
         params = asdict(pair.stages)
         shard_jobs = []
         for sensor in sensors:
-            jobs = [j.with_target(sensor) for j in all_src]
+            jobs = [j.with_virtual_sensor(sensor) for j in all_src]
             # Raycast in tasks of consecutive parts, so that a worker reuses its scenes; as many
             # tasks per sequence as it takes to keep every worker busy.
             per_job = -(-self.workers // max(len(jobs) * len(sensors), 1))
@@ -415,7 +415,7 @@ class Pipeline:
                     "virtual",
                     split,
                     src,
-                    tuple(j.with_target(sensor) for j in js),
+                    tuple(j.with_virtual_sensor(sensor) for j in js),
                     cfg.run.shards_dir,
                     sensor.pose_corrected,
                     src.name,

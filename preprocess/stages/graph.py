@@ -71,7 +71,7 @@ class Stage:
 
     def store_name(self, job: Job) -> str:
         """The stage's name for a job: ``raycast@nuscenes`` for per-target stages."""
-        return self.name + job.require_target().suffix if self.per_target else self.name
+        return self.name + job.require_virtual_sensor().suffix if self.per_target else self.name
 
     def inputs(self, job: Job) -> dict[str, str]:
         """The cache key's inputs: the data key (if read) and every upstream stage's key."""

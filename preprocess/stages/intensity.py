@@ -136,7 +136,7 @@ def intensity_spec(job: Job) -> StageSpec:
 def _compute_part(job: Job, start: int, stop: int):
     def compute(group: zarr.Group):
         cfg = job.stages.intensity
-        sensor = job.require_target().sensor
+        sensor = job.require_virtual_sensor().sensor
         H, W = sensor.shape
         rays = sensor.ray_directions().reshape(-1, 3)
         # The raycast part of these scans (from its part store if not assembled yet).
@@ -179,7 +179,7 @@ def run_intensity_part(job: Job, start: int, stop: int) -> None:
 
 
 def run_intensity(job: Job) -> StageOutput:
-    """The intensity stage of a sequence for ``job.target``.
+    """The intensity stage of a sequence for ``job.virtual_sensor``.
 
     Its store holds intensity [scan, row, col], frame [scan] and part_start, part_stop [part].
     """

@@ -125,7 +125,7 @@ class Job:
         part_scans: scans per part of the per-part stages.
         fingerprint: key of the sequence's input files (see ``fingerprint_files``).
         n_scans: the number of scans.
-        target: for the virtual-scan stages, the virtual sensor.
+        virtual_sensor: for the virtual-scan stages, the sensor they render.
     """
 
     dataset: DatasetConfig
@@ -135,7 +135,7 @@ class Job:
     part_scans: int
     fingerprint: str
     n_scans: int
-    target: VirtualSensor | None = None
+    virtual_sensor: VirtualSensor | None = None
 
     def path(self, stage: str) -> Path:
         """``cache/<dataset>/<sequence>/<stage>.zarr``."""
@@ -169,9 +169,9 @@ class Job:
             {"files": self.fingerprint},
         )
 
-    def with_target(self, target: VirtualSensor) -> Job:
-        """A copy for the virtual-scan stages rendered with ``target``."""
-        return replace(self, target=target)
+    def with_virtual_sensor(self, sensor: VirtualSensor) -> Job:
+        """A copy for the virtual-scan stages rendered with ``sensor``."""
+        return replace(self, virtual_sensor=sensor)
 
     def reader(self, labels: bool = True, require_poses: bool = True, rings: bool = True):
         """Open the sequence; errors name the dataset and sequence.
@@ -187,8 +187,8 @@ class Job:
             self.dataset, self.sequence, labels=labels, require_poses=require_poses, rings=rings
         )
 
-    def require_target(self) -> VirtualSensor:
+    def require_virtual_sensor(self) -> VirtualSensor:
         """The virtual sensor; a clear error when a virtual-scan stage runs without one."""
-        if self.target is None:
-            raise AdaptLPSError(f"{self.where()}: this stage needs a target sensor")
-        return self.target
+        if self.virtual_sensor is None:
+            raise AdaptLPSError(f"{self.where()}: this stage needs a virtual sensor")
+        return self.virtual_sensor

@@ -466,7 +466,7 @@ def raycast_parameters(job: Job) -> dict:
     """The raycast stage's own part of its cache key (the virtual sensor included)."""
     return {
         "raycast": job.stages.raycast,
-        "target": job.require_target().parameters(),
+        "target": job.require_virtual_sensor().parameters(),
         # Scans per part (the key's name stays, so caches stay valid).
         "chunk_scans": job.part_scans,
     }
@@ -496,7 +496,7 @@ def virtual_poses(job: Job, pose: zarr.Group) -> tuple[np.ndarray, np.ndarray]:
     corrected frame (pose-corrected), or the virtual sensor's own frame (without correction,
     where the virtual sensor sits exactly at the source pose).
     """
-    target = job.require_target()
+    target = job.require_virtual_sensor()
     n = pose["T_world_sensor"].shape[0]
     if target.pose_corrected:
         T_cv = target.T_corrected_virtual()
@@ -507,7 +507,7 @@ def virtual_poses(job: Job, pose: zarr.Group) -> tuple[np.ndarray, np.ndarray]:
 def _compute_part(job: Job, start: int, stop: int):
     def compute(group: zarr.Group):
         cfg = job.stages.raycast
-        sensor = job.require_target().sensor
+        sensor = job.require_virtual_sensor().sensor
         H, W = sensor.shape
         pose = open_store(pose_spec(job).path)
         static_map = StaticMap(open_store(map_spec(job).path))
@@ -518,7 +518,7 @@ def _compute_part(job: Job, start: int, stop: int):
         voxel_m = float(static_map.group.attrs["voxel_m"])
         map_key = map_spec(job).key
         n = stop - start
-        target = job.require_target()
+        target = job.require_virtual_sensor()
         keep = None if target.return_keep is None else np.asarray(target.return_keep)
         frames = pose["frame"][:]
         # The part's images are kept in memory and written once (one zarr call per array).
@@ -593,7 +593,7 @@ def run_raycast_parts(job: Job, ranges: tuple[tuple[int, int], ...]) -> None:
 
 
 def run_raycast(job: Job) -> StageOutput:
-    """The raycast stage of a sequence for ``job.target``.
+    """The raycast stage of a sequence for ``job.virtual_sensor``.
 
     Its store holds range, semantic, instance, surface_intensity, hit_kind [scan, row, col],
     T_world_virtual, T_source_virtual, T_out_virtual [scan, i, j], frame [scan] and the parts'

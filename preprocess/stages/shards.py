@@ -164,7 +164,7 @@ class ShardJob:
     def sensor(self) -> SensorModel:
         """The sensor of the store's images."""
         if self.role == "virtual":
-            return self.jobs[0].require_target().sensor
+            return self.jobs[0].require_virtual_sensor().sensor
         return self.dataset.sensor
 
     @property
@@ -255,7 +255,7 @@ def _images(sj: ShardJob, job: Job):
         # Whole parts at a time: one zarr read per array per part, not per scan.
         ray_group = PartReader(open_store(raycast_spec(job).path))
         int_group = PartReader(open_store(intensity_spec(job).path))
-        sensor = job.require_target().sensor
+        sensor = job.require_virtual_sensor().sensor
         for i in range(job.n_scans):
             vs, poses = virtual_scan_of(ray_group, i)
             image, mask, sem, inst = virtual_image(

@@ -22,7 +22,7 @@ def make_job(fmt="nuscenes", options=None, label_space="challenge16", n_scans=40
         label_space=label_space,
     )
     job = Job(ds, "seq", StageConfigs(), Path("/cache"), 25, "f" * 64, n_scans)
-    return job.with_target(VirtualSensor("t", preset("hdl64")))
+    return job.with_virtual_sensor(VirtualSensor("t", preset("hdl64")))
 
 
 def keys(job):

@@ -77,7 +77,9 @@ def test_virtual_scans_beat_naive_reprojection_on_the_test_world(tmp_path, world
     p = Pipeline(cfg, progress=False)
     pair = cfg.pair()
     p.virtual_scans(pair)
-    job = p.jobs(cfg.dataset("a"), pair.stages)["train"][0].with_target(virtual_sensor(p, pair))
+    job = p.jobs(cfg.dataset("a"), pair.stages)["train"][0].with_virtual_sensor(
+        virtual_sensor(p, pair)
+    )
     rays, inten = open_store(raycast_spec(job).path), open_store(intensity_spec(job).path)
     reader = open_sequence(cfg.dataset("a"), "00")
     lm = label_map("semantickitti")

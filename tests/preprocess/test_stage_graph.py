@@ -27,14 +27,14 @@ BY_NAME = {s.name: s for s in STAGES}
 def make_job(stages: StageConfigs | None = None) -> Job:
     ds = DatasetConfig("d", "nuscenes", Path("/nowhere"), preset("hdl32"), {"train": "all"})
     job = Job(ds, "seq", stages or StageConfigs(), Path("/cache"), 25, "f" * 64, 40)
-    return job.with_target(VirtualSensor("t", preset("hdl64")))
+    return job.with_virtual_sensor(VirtualSensor("t", preset("hdl64")))
 
 
 def keys(stages: StageConfigs) -> dict[str, str]:
     """Every stage's key; the shard stores as a virtual and as a source store."""
     job = make_job(stages)
     out = {s.name: s.spec(job).key for s in STAGES if s.parameters is not None}
-    for role, j in (("virtual", job), ("source", replace(job, target=None))):
+    for role, j in (("virtual", job), ("source", replace(job, virtual_sensor=None))):
         sj = shards.ShardJob(role, "train", job.dataset, (j,), Path("/shards"))
         out[f"shards/{role}"] = shards.shard_spec(sj).key
     return out
@@ -87,14 +87,14 @@ def test_a_stage_change_changes_exactly_the_keys_downstream_of_it(changed):
     assert getattr(cfg, name) != value
     new = keys(replace(StageConfigs(), **{changed: replace(cfg, **{name: value})}))
 
-    def depends_on(stage: Stage, with_target: bool = True) -> set[str]:
+    def depends_on(stage: Stage, virtual: bool = True) -> set[str]:
         # A job without a virtual sensor (a source store) reads no per-target stage.
-        ups = [u for u in stage.upstream if with_target or not u.per_target]
+        ups = [u for u in stage.upstream if virtual or not u.per_target]
         return {stage.name} | {a for u in ups for a in {u.name} | ancestors(u)}
 
     expected = {s.name: changed in depends_on(s) for s in STAGES if s.parameters is not None}
     expected["shards/virtual"] = changed in depends_on(shards.STAGE)
-    expected["shards/source"] = changed in depends_on(shards.STAGE, with_target=False)
+    expected["shards/source"] = changed in depends_on(shards.STAGE, virtual=False)
     assert {k: base[k] != new[k] for k in base} == expected
 
 

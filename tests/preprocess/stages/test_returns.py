@@ -127,7 +127,7 @@ def test_pipeline_estimates_the_target_model_and_can_switch_it_off(write_config)
         p = Pipeline(cfg, progress=False)
         pair = cfg.pair()
         targets[mode] = virtual_sensor(p, pair)
-        job = p.jobs(cfg.dataset("a"), pair.stages)["train"][0].with_target(targets[mode])
+        job = p.jobs(cfg.dataset("a"), pair.stages)["train"][0].with_virtual_sensor(targets[mode])
         keys[mode] = raycast_spec(job).key
     keep = np.asarray(targets["estimated"].return_keep)
     assert keep.shape == (32, 64) and np.all((keep >= 0) & (keep <= 1))
