@@ -63,20 +63,29 @@ def wait_for(pattern: Path, proc: subprocess.Popen, timeout: float = 120.0) -> b
     return False
 
 
+def world_config(folder: Path, world_roots, **kw) -> Path:
+    """A pipelines.toml of the test world whose cache and shards lie in ``folder``."""
+    folder.mkdir()
+    path = folder / "pipelines.toml"
+    path.write_text(config_text(world_roots["src"], world_roots["tgt"], folder, **kw))
+    return path
+
+
+def reference_run(folder: Path, world_roots) -> None:
+    """An uninterrupted run in this process: what the other runs must reproduce."""
+    cfg = load_config(world_config(folder, world_roots))
+    Pipeline(cfg, progress=False).virtual_scans(cfg.pair())
+
+
 def test_interrupted_stage_resumes_to_identical_outputs(tmp_path, world_roots, monkeypatch):
     """In-process: a stage dies after some of its parts; the rerun reuses them and matches."""
     from adaptlps.preprocess.stages import raycast
 
     ref = tmp_path / "ref"
-    ref.mkdir()
-    (ref / "pipelines.toml").write_text(config_text(world_roots["src"], world_roots["tgt"], ref))
-    cfg = load_config(ref / "pipelines.toml")
-    Pipeline(cfg, progress=False).virtual_scans(cfg.pair())
+    reference_run(ref, world_roots)
 
     run = tmp_path / "run"
-    run.mkdir()
-    (run / "pipelines.toml").write_text(config_text(world_roots["src"], world_roots["tgt"], run))
-    cfg = load_config(run / "pipelines.toml")
+    cfg = load_config(world_config(run, world_roots))
     real = raycast._compute_part
     calls = []
 
@@ -107,16 +116,10 @@ def test_interrupted_stage_resumes_to_identical_outputs(tmp_path, world_roots, m
 def test_killed_runs_resume_to_identical_outputs(tmp_path, world_roots):
     # Reference: an uninterrupted run in this process.
     ref = tmp_path / "ref"
-    ref.mkdir()
-    (ref / "pipelines.toml").write_text(config_text(world_roots["src"], world_roots["tgt"], ref))
-    cfg = load_config(ref / "pipelines.toml")
-    Pipeline(cfg, progress=False).virtual_scans(cfg.pair())
+    reference_run(ref, world_roots)
 
     run = tmp_path / "run"
-    run.mkdir()
-    (run / "pipelines.toml").write_text(
-        config_text(world_roots["src"], world_roots["tgt"], run, workers=2)
-    )
+    world_config(run, world_roots, workers=2)
     cmd = [
         sys.executable,
         "-m",
@@ -148,14 +151,9 @@ def test_killed_runs_resume_to_identical_outputs(tmp_path, world_roots):
 def test_dask_local_cluster_gives_the_same_outputs(tmp_path, world_roots):
     distributed = pytest.importorskip("distributed")
     ref = tmp_path / "ref"
-    ref.mkdir()
-    (ref / "pipelines.toml").write_text(config_text(world_roots["src"], world_roots["tgt"], ref))
-    cfg = load_config(ref / "pipelines.toml")
-    Pipeline(cfg, progress=False).virtual_scans(cfg.pair())
+    reference_run(ref, world_roots)
     out = tmp_path / "dask"
-    out.mkdir()
-    (out / "pipelines.toml").write_text(config_text(world_roots["src"], world_roots["tgt"], out))
-    cfg = load_config(out / "pipelines.toml")
+    cfg = load_config(world_config(out, world_roots))
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
     ) as cluster:

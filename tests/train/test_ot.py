@@ -74,31 +74,19 @@ def test_plan_equals_pot(seed, n, m, reg, reg_m, dtype):
     assert rel(plan.numpy(), ref) < (1e-6 if dtype == torch.float64 else 1e-4)
 
 
-def test_not_pots_kl_problem():
-    # reg_type="kl" (POT's default) has the reference measure a b^T: a different plan, which
-    # this test keeps us from matching by accident.
+def test_kl_reference_is_pots_kl_problem_and_not_the_default():
+    # reg_type="kl" (POT's default) has the reference measure a b^T (Chizat et al.): our "kl"
+    # is that plan, and our default ("entropy") a different one, which this keeps us from
+    # matching by accident.
     a, b, cost = random_problem(7, 20, 30)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         kl = ot.unbalanced.sinkhorn_unbalanced(
             a, b, cost, 0.1, 1.0, reg_type="kl", numItermax=100000, stopThr=1e-14
         )
-    ours = sinkhorn_unbalanced(torch.tensor(a), torch.tensor(b), torch.tensor(cost), 0.1, 1.0)
-    assert rel(ours.numpy(), kl) > 1e-2
-
-
-def test_kl_reference_is_pots_kl_problem():
-    # reg_type="kl": the entropy's reference is a b^T (Chizat et al.), POT's default.
-    a, b, cost = random_problem(7, 20, 30)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ref = ot.unbalanced.sinkhorn_unbalanced(
-            a, b, cost, 0.1, 1.0, reg_type="kl", numItermax=100000, stopThr=1e-14
-        )
-    ours = sinkhorn_unbalanced(
-        torch.tensor(a), torch.tensor(b), torch.tensor(cost), 0.1, 1.0, reg_type="kl"
-    )
-    assert rel(ours.numpy(), ref) < 1e-6
+    a, b, cost = (torch.tensor(x) for x in (a, b, cost))
+    assert rel(sinkhorn_unbalanced(a, b, cost, 0.1, 1.0, reg_type="kl").numpy(), kl) < 1e-6
+    assert rel(sinkhorn_unbalanced(a, b, cost, 0.1, 1.0).numpy(), kl) > 1e-2
 
 
 def test_kl_reference_destroys_mass_where_entropy_creates_it():
