@@ -478,6 +478,7 @@ class Adapter(nn.Module):
                 threshold=self.cfg.center_threshold,
                 nms_kernel=self.cfg.nms_kernel,
                 top_k=self.cfg.top_k,
+                merge_radius=self.cfg.center_merge_m,
             )
 
     def _samples(self, sem, inst, valid, size, progress):

@@ -181,6 +181,11 @@ class TrainConfig:
     # --- post-processing and evaluation ---
     center_threshold: float = 0.1
     nms_kernel: int = 5
+    # Metric offsets: drop a centre whose voted 3D position lies within this many metres of a
+    # better one's (one near object carries several peaks); 0 = off. Chosen on the oracle of the
+    # demo pair: PQ_th 5.0 -> 9.9 at 1 m, while ground-truth centres and offsets still score
+    # PQ_th 99.8 (2 m: 99.1, it starts merging neighbours).
+    center_merge_m: float = 1.0
     top_k: int = 100
     eval_min_points: int = 15  # nuScenes convention (SemanticKITTI: 50)
     eval_on_points: bool = True  # evaluate on every 3D point where the store keeps them
@@ -225,6 +230,8 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.nms_kernel < 1 or self.nms_kernel % 2 == 0:
             raise ConfigError(f"nms_kernel must be odd and positive, got {self.nms_kernel}")
+        if self.center_merge_m < 0:
+            raise ConfigError(f"center_merge_m must be >= 0, got {self.center_merge_m}")
         if self.lr is not None and self.lr <= 0:
             raise ConfigError(f"lr must be positive, got {self.lr}")
         if list(self.lr_milestones) != sorted(self.lr_milestones):

@@ -146,6 +146,7 @@ def panoptic_of(
         mask=mask,
         ignore_index=space.ignore_index,
         xyz=xyz,
+        merge_radius=cfg.center_merge_m,
     )
 
 

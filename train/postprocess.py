@@ -23,18 +23,23 @@ def panoptic_from_outputs(
     ignore_index: int = 0,
     majority_vote: bool = True,
     xyz: torch.Tensor | None = None,
+    merge_radius: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Panoptic segmentation of a batch (Panoptic-DeepLab style grouping).
 
     1. semantic = argmax of the logits over every class but ``ignore_index``;
     2. centres = local maxima of the heatmap (``nms_kernel`` max-pool) above ``threshold``, the
        ``top_k`` highest per image;
-    3. each thing pixel joins the centre nearest to where its offset points: with metric
+    3. with metric offsets and ``merge_radius`` > 0, a centre whose voted 3D position lies
+       within ``merge_radius`` metres of a higher-scoring centre's is dropped (Fast NMS in 3D:
+       on a range image one near object spans dozens of columns, and several heatmap peaks on
+       it that all point at one centre would otherwise split it);
+    4. each thing pixel joins the centre nearest to where its offset points: with metric
        offsets (3 channels, in the pixel's radial/tangential/up frame, ``data.to_local``), its
        point plus its offset against each centre pixel's point plus that pixel's offset, in
        metres; with pixel offsets (2 channels), its (row, col) plus its
        offset against the centre pixels (the column seam at 0/W is not wrapped);
-    4. with ``majority_vote``, every pixel of an instance takes the instance's majority class.
+    5. with ``majority_vote``, every pixel of an instance takes the instance's majority class.
 
     Args:
         semantic_logits: (B, C, H, W).
@@ -44,6 +49,7 @@ def panoptic_from_outputs(
         things: thing class ids.
         mask: (B, H, W) bool valid pixels, or None (labels outside it are 0).
         xyz: (B, 3, H, W) the pixels' points in metres; required with metric offsets.
+        merge_radius: metres; 0 keeps every peak (pixel offsets ignore it).
 
     Returns:
         semantic (B, H, W) int64 and instance (B, H, W) int64: instance ids 1..top_k on thing
@@ -90,6 +96,8 @@ def panoptic_from_outputs(
             target = points + world  # (B, 3, HW): where each pixel points
             vote = target[b, :, p]  # (N, 3)
             centre = target.gather(2, index[:, None, :].expand(B, 3, k)).transpose(1, 2)
+            if merge_radius > 0:
+                valid &= ~_covered(centre, valid, merge_radius)
             dist = ((vote[:, None, :] - centre[b]) ** 2).sum(-1)  # (N, k)
         else:
             c_row, c_col = (index // W).float(), (index % W).float()
@@ -111,6 +119,18 @@ def panoptic_from_outputs(
     if mask is not None:
         semantic = torch.where(mask, semantic, torch.zeros_like(semantic))
     return semantic, instance
+
+
+def _covered(centre: torch.Tensor, valid: torch.Tensor, radius: float) -> torch.Tensor:
+    """(B, k) True where a higher-scoring valid centre lies within ``radius`` (Fast NMS).
+
+    ``centre`` (B, k, 3) is sorted best first, so "higher-scoring" is "earlier". A centre is
+    dropped by any earlier one in reach, kept or not: one matrix, no sequential pass.
+    """
+    k = centre.shape[1]
+    near = torch.cdist(centre, centre) < radius  # (B, k, k)
+    earlier = torch.ones(k, k, dtype=torch.bool, device=centre.device).triu(1)  # [i, j]: i < j
+    return (near & earlier & valid[:, :, None]).any(1)
 
 
 def to_points(

@@ -46,6 +46,7 @@ def test_toml_file_with_model_table_and_overrides(tmp_path):
         ("select_metric=source_val/XQ", "select_metric must be"),
         ("noequals", "key=value"),
         ("nms_kernel=4", "odd"),
+        ("center_merge_m=-1.0", "center_merge_m must be >= 0"),
     ],
 )
 def test_bad_overrides_are_config_errors(override, message):

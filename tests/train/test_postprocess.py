@@ -125,3 +125,35 @@ def test_metric_centres_lie_on_thing_pixels():
     heat[0, 0, 1, 1] = 0.5
     _, i = panoptic_from_outputs(logits, heat, torch.zeros(1, 3, H, W), (CAR,), xyz=xyz)
     assert (i[0, :, :4] == 1).all() and (i[0, :, 4:] == 0).all()
+
+
+def test_centres_that_vote_for_one_point_merge_and_neighbours_do_not():
+    # One near car spans the left 8 columns and carries two heatmap peaks; its offsets point
+    # near its centre, each pixel's vote 30% of the way back to its own point (as a network's
+    # do), so the two peaks vote 0.5 m apart. A second car's votes land 1.3 m away. Without
+    # merging the near car splits in two; with a 1 m radius it is one instance, and the second
+    # car stays its own.
+    H, W = 4, 12
+    logits = torch.zeros(1, 3, H, W)
+    logits[0, CAR] = 5.0
+    heat = torch.zeros(1, 1, H, W)
+    heat[0, 0, 1, 1], heat[0, 0, 2, 6], heat[0, 0, 1, 10] = 0.9, 0.7, 0.8
+    xyz = torch.zeros(1, 3, H, W)
+    xyz[0, 0] = 6.0
+    xyz[0, 1] = torch.linspace(-2, 2, W)
+    near = torch.arange(W) < 8
+    centre_y = torch.where(near, -0.6, 0.9)  # the two cars' centres, 1.5 m apart
+    world = torch.zeros(1, 3, H, W)
+    world[0, 1] = torch.where(near, 0.7, 1.0) * (centre_y - xyz[0, 1])
+    offset = to_local(world[0], xyz[0])[None]
+    _, split = panoptic_from_outputs(logits, heat, offset, (CAR,), nms_kernel=3, xyz=xyz)
+    assert split[0, :, :8].unique().numel() == 2  # the near car, split between two peaks
+    _, merged = panoptic_from_outputs(
+        logits, heat, offset, (CAR,), nms_kernel=3, xyz=xyz, merge_radius=1.0
+    )
+    assert merged[0, :, :8].unique().numel() == 1 and merged[0, :, 8:].unique().numel() == 1
+    assert merged[0, 0, 0] != merged[0, 0, 11] and (merged > 0).all()
+    _, too_wide = panoptic_from_outputs(
+        logits, heat, offset, (CAR,), nms_kernel=3, xyz=xyz, merge_radius=2.0
+    )
+    assert too_wide.unique().numel() == 1  # a radius beyond the gap joins the neighbours too
