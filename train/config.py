@@ -175,7 +175,10 @@ class TrainConfig:
     # "focal": the penalty-reduced focal loss of CenterNet on the Gaussian targets (confident
     # peaks); "bce": binary cross-entropy on them; "mse": Panoptic-DeepLab's squared error x 200.
     center_loss: str = "focal"
-    center_weight: float = 1.0
+    # 0.2: on the demo pair's oracle (800 SGD steps) the focal term at weight 1 took the shared
+    # trunk from the semantics (mIoU 45 -> 52.5, PQ_th 11.9 -> 14.8 at 0.2; see
+    # benchmarks/bench_panoptic_parts.py), while its peaks stayed confident (bce's did not)
+    center_weight: float = 0.2
     offset_weight: float = 1.0  # per metre (metric offsets) or per pixel (pixel offsets: 0.1)
     class_weight_power: float = 0.5  # class weights = (frequency + 1e-3) ** -power
     # --- post-processing and evaluation ---
