@@ -11,8 +11,9 @@ Usage::
 
 Options every reader takes: ``label_space`` ("challenge16", the common space, or "sem13"),
 ``require_poses`` (refuse sources without poses instead of reading them with identity poses and
-a warning) and ``labels`` (False skips the label files). Format-specific ones: nuScenes
-``version``, ``sweeps``; PandaSet ``lidar``. Registering a reader is one line in ``READERS``.
+a warning), ``labels`` (False skips the label files) and ``rings`` (False may leave each scan's
+ring None where recovering it costs). Format-specific ones: nuScenes ``version``, ``sweeps``;
+PandaSet ``lidar``, ``optical_centre_m``. Registering a reader is one line in ``READERS``.
 """
 
 from __future__ import annotations
@@ -37,6 +38,9 @@ class Reader(Protocol):
     scans, ``reader[i]`` reads scan ``i`` from disk (a Scan in the common sensor frame, x forward,
     y left, z up, with ``T_world_sensor``, intensity in [0, 1] and labels in the label space),
     and iterating yields the scans in order.
+
+    Every reader takes the options named in this module's docstring; ``rings`` True gives each
+    scan its ``ring`` where the format records it or allows recovering it.
 
     Attributes:
         sensor: name of the sensor preset of the dataset (adaptlps.shared.sensors.PRESETS).

@@ -503,8 +503,10 @@ class NuScenesReader(SequenceReader):
         label_space: str = "challenge16",
         require_poses: bool = False,
         labels: bool = True,
+        rings: bool = True,
         _frames: list[_Frame] | None = None,
     ):
+        del rings  # stored with every point: always given
         self.root, self.sequence, self.labels = Path(root), str(sequence), labels
         self.label_space = label_space
         self._tables: list[Path] = []

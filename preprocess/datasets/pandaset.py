@@ -115,8 +115,10 @@ class PandaSetReader(SequenceReader):
         require_poses: bool = False,
         labels: bool = True,
         optical_centre_m: float | None = None,
+        rings: bool = True,
     ):
         del require_poses  # poses are always required here
+        del rings  # the recorded laser ids are always given
         self.root, self.sequence, self.lidar, self.labels = Path(root), str(sequence), lidar, labels
         if lidar not in (0, 1, None):
             raise ConfigError(f"PandaSet lidar must be 0, 1 or None, not {lidar!r}")

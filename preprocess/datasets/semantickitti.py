@@ -139,8 +139,9 @@ class SemanticKittiReader(SequenceReader):
         label_space: "challenge16" (the common space) or "sem13".
         require_poses: refuse a sequence without poses.txt/calib.txt instead of warning.
         labels: read the .label files when they exist.
-        unfold_rings: give each scan its rings from the stored point order when it allows it
-            (see ``unfolded_rings``); False: always None (nearest-beam rows).
+        rings: give each scan its rings from the stored point order when it allows it (see
+            ``unfolded_rings``); False: always None (nearest-beam rows), and 13-25 ms a scan
+            faster.
     """
 
     sensor = "hdl64"
@@ -153,10 +154,10 @@ class SemanticKittiReader(SequenceReader):
         label_space: str = "challenge16",
         require_poses: bool = False,
         labels: bool = True,
-        unfold_rings: bool = True,
+        rings: bool = True,
     ):
         self.root, self.sequence = Path(root), str(sequence)
-        self.unfold_rings = bool(unfold_rings)
+        self.rings = bool(rings)
         self.dir = _sequences_dir(self.root) / self.sequence
         self.files = sorted((self.dir / "velodyne").glob("*.bin"))
         if not self.files:
@@ -231,7 +232,7 @@ class SemanticKittiReader(SequenceReader):
             semantic,
             instance,
             moving,
-            unfolded_rings(points) if self.unfold_rings else None,
+            unfolded_rings(points) if self.rings else None,
             pose,
             float(self.times[frame]),
             frame,

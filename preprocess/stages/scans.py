@@ -30,13 +30,6 @@ def where(dataset: str, sequence: str, frame: int | None = None) -> str:
     return f"{dataset}/{sequence}" + (f"/frame {frame}" if frame is not None else "")
 
 
-# Reader options that skip recovering each scan's rings, for the readers where that costs:
-# SemanticKITTI unfolds the stored point order (~13-25 ms a 120k-point scan, more than reading
-# the files). Rings only decide the pixels of a scan's own range image (the shard stores and
-# the return model); the pose, map, mesh and intensity stages never read them.
-_NO_RINGS = {"semantickitti": {"unfold_rings": False}}
-
-
 def open_sequence(
     dataset: DatasetConfig,
     sequence: str,
@@ -51,16 +44,19 @@ def open_sequence(
         sequence: the sequence name.
         labels: read the label files.
         require_poses: refuse a sequence without pose files.
-        rings: give scans their ``ring`` where the reader recovers it; False may leave it None
-            (faster; for stages that do not read it).
+        rings: the readers' ``rings`` option: False may leave each scan's ring None where
+            recovering it costs (SemanticKITTI unfolds the stored point order, 13-25 ms a scan,
+            more than reading its files). Rings only decide the pixels of a scan's own range
+            image (the shard stores and the return model); the pose, map, mesh and intensity
+            stages never read them. A dataset whose options say ``rings = false`` never gets
+            them.
     """
     from adaptlps.preprocess.datasets import open_reader
 
     options = {"label_space": dataset.label_space, **dataset.options}
     options.setdefault("require_poses", require_poses)
     options["labels"] = labels
-    if not rings:
-        options.update(_NO_RINGS.get(dataset.format, {}))
+    options["rings"] = bool(rings and options.get("rings", True))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

@@ -139,7 +139,7 @@ def test_list_sequences(real_data, tiny_kitti):
 def test_real_rings_fill_more_than_nearest_beam(real_data, seq, fill_unfold, fill_nearest):
     sensor = preset("hdl64")
     _, scan = _read_real(real_data, seq)
-    _, plain = _read_real(real_data, seq, unfold_rings=False)
+    _, plain = _read_real(real_data, seq, rings=False)
     assert plain.ring is None
     np.testing.assert_array_equal(scan.ring, 63 - unfold_scan_rows(scan.points))
 
