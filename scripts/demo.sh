@@ -3,9 +3,11 @@
 #   synthetic demo worlds -> virtual scans and shards (kitti -> nuscenes) ->
 #   adaptlps-train --method source-only, then --method adaptlps fine-tuned from it ->
 #   adaptlps-eval of both on the target validation scans -> the PQ table side by side.
-# Both runs use AdamW with a cosine schedule: 2e-3 from scratch, 5e-4 for fine-tuning, at which
-# 160 steps move the weights (Adam at 1e-4 for 80-120 steps capped each weight's change at
-# 0.01, so only IMN's closed-form fit acted). The adapting run keeps target batch-norm
+# Both runs follow a cosine schedule on 512-column crops: source-only from scratch with SGD
+# (0.07, which moved the weights twice as far as AdamW 2e-3 and segmented more things on the
+# demo pair's oracle), the adapting run fine-tuned with AdamW at 5e-4, at which 160 steps move
+# the weights (Adam at 1e-4 for 80-120 steps capped each weight's change at 0.01, so only IMN's
+# closed-form fit acted). The adapting run keeps target batch-norm
 # statistics (target_bn=domain). Each run prints what it learned (weight movement, every loss
 # term's first and last epoch, the OT plan's mass).
 # Knobs (environment): DEMO_STEPS (source-only steps), DEMO_ADAPT_STEPS, DEMO_RUNS (output dir).
@@ -13,9 +15,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
 RUNS=${DEMO_RUNS:-runs/demo}
-STEPS=${DEMO_STEPS:-400}
+STEPS=${DEMO_STEPS:-800}
 ADAPT_STEPS=${DEMO_ADAPT_STEPS:-160}
-EPOCH=${DEMO_EPOCH_STEPS:-40}
+EPOCH=${DEMO_EPOCH_STEPS:-80}
 start=$(date +%s)
 stamp() { echo "== [$(( $(date +%s) - start )) s] $*"; }
 
@@ -29,16 +31,17 @@ stamp "2/5 virtual scans and shards: kitti (hdl64) rendered as nuscenes (hdl32)"
 rm -rf "$RUNS"
 common=(--set "steps_per_epoch=$EPOCH" --set progress=false --set workers=1
         --set source_dataset=kitti --set target_dataset=nuscenes
-        --set optimizer=adamw --set lr_schedule=cosine --set warmup_steps=20)
+        --set crop_width=512 --set lr_schedule=cosine --set warmup_steps=20)
 
 stamp "3/5 adaptlps-train --method source-only ($STEPS steps on the virtual scans)"
 "$BIN/adaptlps-train" shards --method source-only "${common[@]}" \
-  --set "epochs=$(( STEPS / EPOCH ))" --set "out_dir=$RUNS/source-only"
+  --set "epochs=$(( STEPS / EPOCH ))" --set "out_dir=$RUNS/source-only" --set optimizer=sgd
 
 stamp "4/5 adaptlps-train --method adaptlps (fine-tuned from source-only, $ADAPT_STEPS steps)"
 "$BIN/adaptlps-train" shards --method adaptlps "${common[@]}" \
   --set "epochs=$(( ADAPT_STEPS / EPOCH ))" --set "out_dir=$RUNS/adaptlps" \
-  --set "init_from=$RUNS/source-only/best.pt" --set lr=5e-4 --set target_bn=domain
+  --set "init_from=$RUNS/source-only/best.pt" --set optimizer=adamw --set lr=5e-4 \
+  --set target_bn=domain
 
 stamp "5/5 adaptlps-eval on the target validation scans"
 for m in source-only adaptlps; do
