@@ -143,6 +143,10 @@ class TrainConfig:
     crop_width: int = 768  # random horizontal crops in training; evaluation uses full width
     flip: bool = True
     center_sigma: float = 2.0  # pixels, of the Gaussian centre heatmap targets
+    # > 0: each instance's sigma = max(center_sigma, this x sqrt(its pixels)). 0.15 on the demo
+    # pair's oracle (800 steps, one seed): PQ_th 14.8 -> 16.8, but with true semantics in place
+    # its centres scored lower (45.6 against 53.3), so it is not the default yet.
+    center_sigma_scale: float = 0.0
     # Instance offsets: "metric" = 3D offsets to the instance's mean point in metres (one scale
     # for an object near or far); "pixel" = (row, col) offsets in pixels (Panoptic-DeepLab).
     offsets: str = "metric"
@@ -233,6 +237,8 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.nms_kernel < 1 or self.nms_kernel % 2 == 0:
             raise ConfigError(f"nms_kernel must be odd and positive, got {self.nms_kernel}")
+        if self.center_sigma_scale < 0:
+            raise ConfigError(f"center_sigma_scale must be >= 0, got {self.center_sigma_scale}")
         if self.center_merge_m < 0:
             raise ConfigError(f"center_merge_m must be >= 0, got {self.center_merge_m}")
         if self.lr is not None and self.lr <= 0:

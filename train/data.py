@@ -368,6 +368,7 @@ def instance_targets(
     things: np.ndarray,
     sigma: float,
     xyz: np.ndarray | None = None,
+    sigma_scale: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Centre heatmap and offset targets of one range image.
 
@@ -389,7 +390,10 @@ def instance_targets(
 
     Args:
         semantic, instance: (H, W) labels; mask: (H, W) bool; things: (C,) bool thing classes.
-        sigma: Gaussian standard deviation in pixels.
+        sigma: Gaussian standard deviation in pixels (the smallest, with ``sigma_scale``).
+        sigma_scale: > 0: each instance's sigma is ``max(sigma, sigma_scale * sqrt(pixels))``,
+            so a near object that spans dozens of columns gets a peak as wide as it is
+            (CenterNet sizes its Gaussians by the box); 0: ``sigma`` for every instance.
         xyz: (3, H, W) float, the points of the pixels (sensor frame, metres), or None.
 
     Returns:
@@ -422,8 +426,9 @@ def instance_targets(
         peak = first[np.searchsorted(seg[first], np.arange(len(counts)))]
         c_row, c_col = rows[peak].astype(np.float64), cols[peak].astype(np.float64)
     # Separable Gaussians: (K, H) x (K, W) -> max over K of their outer products.
-    g_row = np.exp(-((np.arange(H)[None] - c_row[:, None]) ** 2) / (2 * sigma**2))
-    g_col = np.exp(-((np.arange(W)[None] - c_col[:, None]) ** 2) / (2 * sigma**2))
+    s = np.maximum(sigma, sigma_scale * np.sqrt(counts))[:, None] if sigma_scale > 0 else sigma
+    g_row = np.exp(-((np.arange(H)[None] - c_row[:, None]) ** 2) / (2 * s**2))
+    g_col = np.exp(-((np.arange(W)[None] - c_col[:, None]) ** 2) / (2 * s**2))
     center[0] = np.einsum("kh,kw->khw", g_row, g_col).max(0)
     return center, offset
 
@@ -437,7 +442,7 @@ class ShardSet:
         space: the label space (for the thing classes of the targets).
         crop_width: training crop width (ignored without augmentation).
         flip: random horizontal flips in training.
-        sigma: centre heatmap sigma in pixels.
+        sigma: centre heatmap sigma in pixels; sigma_scale: see ``instance_targets``.
         with_points: also return the per-point arrays (evaluation on every point).
         offsets: ``metric`` (3D offsets in metres) or ``pixel`` targets (``instance_targets``).
         targets: compute the centre and offset targets (training); evaluation and calibration
@@ -452,6 +457,7 @@ class ShardSet:
         crop_width: int = 768,
         flip: bool = True,
         sigma: float = 2.0,
+        sigma_scale: float = 0.0,
         with_points: bool = False,
         offsets: str = "metric",
         targets: bool = True,
@@ -463,7 +469,7 @@ class ShardSet:
         self.things = space.thing_mask()
         self.crop_width = crop_width
         self.flip = flip
-        self.sigma = sigma
+        self.sigma, self.sigma_scale = sigma, sigma_scale
         self.with_points = with_points and all(
             "point_offset" in _group(s.path) for s in self.stores
         )
@@ -523,7 +529,13 @@ class ShardSet:
         }
         if self.targets:
             out["center"], out["offset"] = instance_targets(
-                semantic, instance, mask, self.things, self.sigma, xyz if self.metric else None
+                semantic,
+                instance,
+                mask,
+                self.things,
+                self.sigma,
+                xyz if self.metric else None,
+                self.sigma_scale,
             )
         if self.with_points and rng is None:
             lo, hi = (int(v) for v in _read(group, "point_offset", slice(i, i + 2), where))

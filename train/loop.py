@@ -353,7 +353,14 @@ def _run_data(cfg: TrainConfig, shards_dir, world: int, stats_dict: dict | None)
 
     def augmented(infos) -> ShardSet:
         return ShardSet(
-            infos, stats, space, cfg.crop_width, cfg.flip, cfg.center_sigma, offsets=cfg.offsets
+            infos,
+            stats,
+            space,
+            cfg.crop_width,
+            cfg.flip,
+            cfg.center_sigma,
+            cfg.center_sigma_scale,
+            offsets=cfg.offsets,
         )
 
     train_set = augmented(stores.train)

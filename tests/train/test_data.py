@@ -100,6 +100,23 @@ def test_instance_targets_known_answer():
     assert center.max() == 0 and offset.max() == 0
 
 
+def test_centre_sigma_grows_with_the_instance_when_scaled():
+    sem = np.zeros((12, 40), np.int64)
+    inst = np.zeros((12, 40), np.int64)
+    sem[2:11, 2:35], inst[2:11, 2:35] = CAR, 1  # 9 x 33 pixels centred at (6, 18)
+    sem[4:6, 36:38], inst[4:6, 36:38] = CAR, 2  # 4 pixels
+    mask = np.ones((12, 40), bool)
+    things = CHALLENGE16.thing_mask()
+    fixed, _ = instance_targets(sem, inst, mask, things, 1.0)
+    scaled, _ = instance_targets(sem, inst, mask, things, 1.0, sigma_scale=0.25)
+    big = 0.25 * np.sqrt(9 * 33)  # 4.3 px
+    assert fixed[0, 6, 18 + 4] == pytest.approx(np.exp(-8.0))
+    assert scaled[0, 6, 18 + 4] == pytest.approx(np.exp(-16 / (2 * big**2)))
+    assert scaled[0, 6, 18] == pytest.approx(1.0)
+    # the small car keeps the smallest sigma (0.25 x 2 < 1): the same peak either way
+    assert scaled[0, 5, 36:38].tolist() == fixed[0, 5, 36:38].tolist()
+
+
 def test_normalisation_flip_and_crop(shards_dir):
     stores = select_stores(TrainConfig(), shards_dir)
     stats = compute_stats(stores.train, stores.space)
