@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from adaptlps.shared.jsonio import write_json
-from adaptlps.train.data import ShardSet, find_stores
+from adaptlps.train.data import ShardSet, find_stores, training_set
 from adaptlps.train.evaluate import load_for_evaluation
 from adaptlps.train.metrics import PanopticEvaluator
 from adaptlps.train.model import autocast, memory_format
@@ -133,11 +133,8 @@ def main() -> None:
     args = parser.parse_args()
     m = load_for_evaluation(args.checkpoint, args.shards, "auto", args.role, workers=0)
     stores = find_stores(m.cfg, args.shards, args.role, args.split)
-    cfg = m.cfg
-    shards = ShardSet(
-        stores, m.stats, m.space, offsets=cfg.offsets, sigma=cfg.center_sigma, targets=True
-    )
-    radii = args.merge_radius if args.merge_radius is not None else [cfg.center_merge_m]
+    shards = training_set(stores, m.stats, m.space, m.cfg)  # its targets, as the run made them
+    radii = args.merge_radius if args.merge_radius is not None else [m.cfg.center_merge_m]
     results = {}
     for radius in radii:
         table = parts_table(m, shards, radius)

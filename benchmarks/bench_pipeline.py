@@ -418,7 +418,7 @@ def scene_memory(args) -> dict:
 
     from adaptlps.preprocess.config import RaycastConfig
     from adaptlps.preprocess.stages import raycast
-    from adaptlps.preprocess.stages.aggregate import StaticMap
+    from adaptlps.preprocess.stages.aggregate import TILE_FIELDS, StaticMap
     from adaptlps.shared.sensors import preset
 
     base_rss = current_rss_mb()
@@ -467,25 +467,12 @@ def scene_memory(args) -> dict:
         print(f"  block {b}: {out[f'block_{k}']}", flush=True)
     out["rss_before_mb"] = base_rss
     out["peak_rss_mb"] = peak_rss_mb()
-    out["decoded_tiles_mb"] = (
-        sum(
-            sum(
-                np.asarray(getattr(t, f)).nbytes
-                for f in (
-                    "points",
-                    "normal",
-                    "intensity",
-                    "semantic",
-                    "instance",
-                    "count",
-                    "spacing",
-                    "gap",
-                )
-            )
-            for t in static_map._cache.values()
-        )
-        / 2**20
+    decoded = sum(
+        np.asarray(getattr(t, name)).nbytes
+        for t in static_map._cache.values()
+        for name, _, _ in TILE_FIELDS
     )
+    out["decoded_tiles_mb"] = decoded / 2**20
     return out
 
 

@@ -190,8 +190,8 @@ class TrainConfig:
     nms_kernel: int = 5
     # Metric offsets: drop a centre whose voted 3D position lies within this many metres of a
     # better one's (one near object carries several peaks); 0 = off. Chosen on the oracle of the
-    # demo pair: PQ_th 5.0 -> 9.9 at 1 m, while ground-truth centres and offsets still score
-    # PQ_th 99.8 (2 m: 99.1, it starts merging neighbours).
+    # demo pair: PQ_th 8.0 -> 11.9 at 1 m (same checkpoint), while ground-truth centres and
+    # offsets still score PQ_th 99.8 (2 m: 99.1, it starts merging neighbours).
     center_merge_m: float = 1.0
     top_k: int = 100
     eval_min_points: int = 15  # nuScenes convention (SemanticKITTI: 50)

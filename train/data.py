@@ -544,6 +544,26 @@ class ShardSet:
         return out
 
 
+def training_set(
+    infos: Sequence[ShardInfo], stats: DataStats, space: LabelSpace, cfg: TrainConfig
+) -> ShardSet:
+    """A run's training ShardSet: crops, flips and instance targets as ``cfg`` sets them.
+
+    Scans loaded without an rng are whole and unflipped, with the same targets (what a
+    diagnostic that compares a model with its training targets reads).
+    """
+    return ShardSet(
+        infos,
+        stats,
+        space,
+        crop_width=cfg.crop_width,
+        flip=cfg.flip,
+        sigma=cfg.center_sigma,
+        sigma_scale=cfg.center_sigma_scale,
+        offsets=cfg.offsets,
+    )
+
+
 def _read(group: zarr.Group, name: str, index, where: Path, dtype=None) -> np.ndarray:
     # One line naming the store, the array and the scan for a damaged chunk, instead of the
     # codec's traceback from inside zarr.

@@ -40,6 +40,7 @@ from adaptlps.train.data import (
     eval_loader,
     select_stores,
     train_loader,
+    training_set,
 )
 from adaptlps.train.diagnostics import learning_report
 from adaptlps.train.evaluate import evaluate_splits, target_stats
@@ -351,19 +352,7 @@ def _run_data(cfg: TrainConfig, shards_dir, world: int, stats_dict: dict | None)
         else compute_stats(stores.train, space, cfg.class_weight_power)
     )
 
-    def augmented(infos) -> ShardSet:
-        return ShardSet(
-            infos,
-            stats,
-            space,
-            cfg.crop_width,
-            cfg.flip,
-            cfg.center_sigma,
-            cfg.center_sigma_scale,
-            offsets=cfg.offsets,
-        )
-
-    train_set = augmented(stores.train)
+    train_set = training_set(stores.train, stats, space, cfg)
     steps_per_epoch = cfg.steps_per_epoch or len(train_set) // (cfg.batch_size * world)
     if steps_per_epoch == 0:
         raise DataError(
@@ -390,7 +379,7 @@ def _run_data(cfg: TrainConfig, shards_dir, world: int, stats_dict: dict | None)
         stores=stores,
         stats=stats,
         train_set=train_set,
-        target_set=augmented(stores.target_train) if cfg.adapts else None,
+        target_set=training_set(stores.target_train, stats, space, cfg) if cfg.adapts else None,
         val_sets=val_sets,
         val_loaders={
             k: eval_loader(v, cfg.eval_batch_size, cfg.workers, persistent=True)

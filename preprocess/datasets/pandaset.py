@@ -118,7 +118,7 @@ class PandaSetReader(SequenceReader):
         rings: bool = True,
     ):
         del require_poses  # poses are always required here
-        del rings  # the recorded laser ids are always given
+        del rings  # not recovered for PandaSet: scan.ring is always None
         self.root, self.sequence, self.lidar, self.labels = Path(root), str(sequence), lidar, labels
         if lidar not in (0, 1, None):
             raise ConfigError(f"PandaSet lidar must be 0, 1 or None, not {lidar!r}")

@@ -634,6 +634,6 @@ class StaticMap:
         for k in ids:
             self._cache[k] = out[k]
             self._cache.move_to_end(k)
-            while len(self._cache) > self.cache_tiles:
-                self._cache.popitem(last=False)
+        while len(self._cache) > self.cache_tiles:
+            self._cache.popitem(last=False)
         return [out[k] for k in ids]

@@ -46,10 +46,10 @@ def open_sequence(
         require_poses: refuse a sequence without pose files.
         rings: the readers' ``rings`` option: False may leave each scan's ring None where
             recovering it costs (SemanticKITTI unfolds the stored point order, 13-25 ms a scan,
-            more than reading its files). Rings only decide the pixels of a scan's own range
-            image (the shard stores and the return model); the pose, map, mesh and intensity
-            stages never read them. A dataset whose options say ``rings = false`` never gets
-            them.
+            more than reading its files; nuScenes records them; PandaSet gives none). Rings
+            only decide the pixels of a scan's own range image (the shard stores and the return
+            model); the pose, map, mesh and intensity stages never read them. A dataset whose
+            options say ``rings = false`` never gets them.
     """
     from adaptlps.preprocess.datasets import open_reader
 

@@ -47,6 +47,7 @@ def test_toml_file_with_model_table_and_overrides(tmp_path):
         ("noequals", "key=value"),
         ("nms_kernel=4", "odd"),
         ("center_merge_m=-1.0", "center_merge_m must be >= 0"),
+        ("center_sigma_scale=-0.1", "center_sigma_scale must be >= 0"),
     ],
 )
 def test_bad_overrides_are_config_errors(override, message):

@@ -29,8 +29,11 @@ def test_every_reader_takes_the_rings_option(tiny):
     assert (with_rings.points == without.points).all()
     if fmt == "semantickitti":  # the one reader for which rings cost (scan unfolding)
         assert without.ring is None
-    else:  # recorded with every point: given either way
-        assert (without.ring is None) == (with_rings.ring is None)
+    elif fmt == "nuscenes":  # recorded with every point: given either way
+        assert with_rings.ring is not None
+        assert (without.ring == with_rings.ring).all()
+    else:  # PandaSet records no rings
+        assert with_rings.ring is None and without.ring is None
 
 
 def test_a_dataset_option_rings_false_is_kept_when_a_stage_asks_for_rings(tiny_kitti):
