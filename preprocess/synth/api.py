@@ -282,9 +282,12 @@ def generate_dataset(
             for f in range(frames):
                 t = float(world.ego.times_s[f])
                 T_ego = world.ego.T_world_ego[f]
+                # The recording sensor rides on the body (pitch, roll); the ground-truth
+                # sensors sit on the level ego frame, at their nominal mounting.
+                T_body = world.ego.body(f)
                 t0 = time.perf_counter()
                 caster.set_time(t, T_ego[:3, 3], reach)
-                T_sensor = sensor_pose(spec.sensor, T_ego)
+                T_sensor = sensor_pose(spec.sensor, T_body)
                 scan = simulate_scan(caster, spec, T_sensor, rng, native_dirs)
                 _, inst, mov = scan_labels(world, scan)
                 counts.append(int(scan.valid.sum()))
@@ -297,7 +300,7 @@ def generate_dataset(
                     if format in ("pandaset", "nuscenes")
                     else []
                 )
-                writer.write_frame(FrameRecord(f, t, T_ego, scan, inst, mov, cuboids))
+                writer.write_frame(FrameRecord(f, t, T_ego, scan, inst, mov, cuboids, T_body))
                 t2 = time.perf_counter()
                 timing["simulate"] += t1 - t0
                 timing["write"] += t2 - t1
@@ -310,7 +313,7 @@ def generate_dataset(
                             (ideal, scan_labels(world, ideal)),
                             (rec, scan_labels(world, rec)),
                         )
-                    gt.write_frame(i, k, f, t, T_ego, T_sensor, pairs)
+                    gt.write_frame(i, k, f, t, T_ego, T_sensor, pairs, spec.sensor.T_level_sensor())
                     timing["groundtruth"] += time.perf_counter() - t2
                 i += 1
             writer.end_sequence()

@@ -13,7 +13,7 @@ Layout (zarr v3 group ``groundtruth.zarr`` beside the dataset, named dimensions)
     frame           int32   [scan]              frame index inside its sequence
     time_s          float64 [scan]              since the sequence start
     T_world_ego     float64 [scan, 4, 4]        ego pose (origin on the road, x forward, level)
-    T_world_source  float64 [scan, 4, 4]        the dataset's own sensor (common sensor frame)
+    T_world_source  float64 [scan, 4, 4]        the dataset's own sensor (on the tilting body)
     T_dataset_world float64 [sequence, 4, 4]    world -> the frame of the dataset's poses
     <sensor>/T_world_sensor            float64 [scan, 4, 4]
     <sensor>/{ideal,recorded}/range    float32 [scan, row, col]   m, 0 = no return
@@ -46,17 +46,22 @@ CONVENTIONS = {
     "(nuScenes / PandaSet files store x right, y forward; their readers rotate into it)",
     "T_a_b": "maps b-frame points into frame a (4x4, float64)",
     "T_world_ego": "ego frame: origin on the road surface below the sensors, x forward, z up, "
-    "level (the roads are flat); identical for every sensor of a frame",
+    "level (the roads are flat): the road-following frame the ground-truth sensors sit on",
     "T_world_sensor": "T_world_ego @ T_ego_sensor, with T_ego_sensor = "
     "SensorModel.T_level_sensor() = translation (0, 0, mounting_height_m) @ Ry(pitch_deg) "
     "Rx(roll_deg); all sensors sit straight above the ego origin (no lever arm), so two "
     "sensors of a frame differ only in height and tilt; stored per sensor and scan",
-    "T_source_sensor": "pose of a ground-truth sensor in the dataset's own sensor frame "
-    "(inverse(T_world_source) @ T_world_sensor); constant over scans, in each sensor's attrs",
+    "T_world_source": "the recording sensor rides on the ego's sprung body: T_world_ego @ "
+    "Ry(pitch) Rx(roll) @ T_ego_source, the body's pitch and roll from its accelerations and "
+    "the road's unevenness (adaptlps.preprocess.synth.trajectory.body_motion)",
+    "T_source_sensor": "the nominal pose of a ground-truth sensor in the dataset's own sensor "
+    "frame (inverse(T_ego_source) @ T_ego_sensor, both on a level body), in each sensor's attrs",
     "T_dataset_world": "maps world points into the frame of the poses a reader returns for "
     "this dataset: SemanticKITTI = the first scan's velodyne frame of the sequence (poses.txt "
     "is relative to scan 0); nuScenes = the global frame of ego_pose = world; PandaSet = world. "
-    "So reader pose = T_dataset_world @ T_world_source",
+    "So reader pose = T_dataset_world @ T_world_source, except for nuScenes, whose ego_pose is "
+    "2-D (x, y, yaw; z = 0) as the real one: its reader pose is T_dataset_world @ T_world_ego "
+    "@ T_ego_source, without the body's pitch and roll",
     "range": "metres along the pixel's ray, 0 where mask is false; the point of a pixel in its "
     "sensor's frame is range * SensorModel.ray_directions()[row, col] (exact: one ray per "
     "pixel), so x, y, z are not stored",
@@ -147,12 +152,14 @@ class GroundTruthWriter:
         T_world_ego: np.ndarray,
         T_world_source: np.ndarray,
         scans: dict[str, tuple[tuple[SimScan, tuple], tuple[SimScan, tuple]]],
+        T_ego_source: np.ndarray | None = None,
     ) -> None:
         """Add scan ``i`` (scans must come in order).
 
         ``scans`` holds per sensor (ideal, recorded), each as (SimScan, labels), labels =
         (semantic (H, W) uint8, instance (H, W) uint32, moving (H, W) bool). Frames are buffered
-        and written in blocks of ``FLUSH_SCANS``.
+        and written in blocks of ``FLUSH_SCANS``. ``T_ego_source`` is the source's nominal
+        mounting (default: its pose relative to T_world_ego at this frame).
         """
         if i != self._next:
             raise ValueError(
@@ -162,7 +169,11 @@ class GroundTruthWriter:
         self._meta.append((sequence, frame, time_s, T_world_ego, T_world_source))
         for name, pair in scans.items():
             T = pair[0][0].T_world_sensor
-            self._poses.setdefault(name, inverse(T_world_source) @ T)
+            if name not in self._poses:
+                T_es = T_ego_source
+                if T_es is None:
+                    T_es = inverse(T_world_ego) @ T_world_source
+                self._poses[name] = inverse(T_es) @ inverse(T_world_ego) @ T
             entry = [T]
             for scan, (sem, inst, mov) in pair:
                 entry.append((scan.range_m, scan.intensity, scan.valid, sem, inst, mov))

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+from adaptlps.preprocess.synth.trajectory import BodyMotion
 from adaptlps.shared.errors import ConfigError
 
 
@@ -52,6 +53,7 @@ class Style:
             sidewalk class) instead of terrain.
         terrain_rise: slope of the terrain away from the streets (hills behind the blocks).
         speed_mps: (min, max) ego speed.
+        body: the ego body's motion on its suspension (pitch, roll): its sensors are not level.
     """
 
     name: str
@@ -87,6 +89,7 @@ class Style:
     paved_m: float
     terrain_rise: float
     speed_mps: tuple[float, float]
+    body: BodyMotion = BodyMotion()
 
     def to_dict(self) -> dict:
         """All fields as JSON values."""

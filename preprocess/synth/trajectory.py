@@ -3,6 +3,11 @@
 Everything lives on the flat world plane z = 0 (the road surface); headings are yaw angles about
 +z, 0 along +x, counter-clockwise. A pose ``T_world_object`` maps an object's local frame (x
 forward, y left, z up, origin on the ground) into the world.
+
+The ego's body moves on its suspension (``body_motion``): it pitches when it speeds up or slows
+down, rolls in curves and wobbles on the road's unevenness, so its sensors are not level. Real
+recordings show this, and it is what pose correction (paper III-A.1) and the nuScenes pose
+refinement (nuScenes' ego_pose is 2-D) have to undo.
 """
 
 from __future__ import annotations
@@ -10,6 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from adaptlps.shared.geometry import rot_x, rot_y
 
 
 class Polyline:
@@ -157,15 +164,78 @@ class EgoTrajectory:
 
     Attributes:
         times_s: (n,) float64 frame times from 0.
-        T_world_ego: (n, 4, 4) float64 poses.
+        T_world_ego: (n, 4, 4) float64 poses: the level, road-following frame.
         lateral_m: the ego's lane offset from the centre line.
         s_m: (n,) arc lengths along the main road.
+        T_world_body: (n, 4, 4) float64 poses of the sprung body, which carries the sensors:
+            T_world_ego tilted by the body's pitch and roll (``body_motion``); None: level.
     """
 
     times_s: np.ndarray
     T_world_ego: np.ndarray
     lateral_m: float
     s_m: np.ndarray
+    T_world_body: np.ndarray | None = None
+
+    def body(self, f: int) -> np.ndarray:
+        """(4, 4) pose of the body (the sensors' mount) at frame f."""
+        return self.T_world_ego[f] if self.T_world_body is None else self.T_world_body[f]
+
+
+@dataclass(frozen=True)
+class BodyMotion:
+    """How the ego's body moves on its suspension.
+
+    Attributes:
+        pitch_deg_per_mps2: nose-down pitch per m/s^2 of braking (a car's pitch gradient,
+            ~3 deg/g).
+        roll_deg_per_mps2: outward roll per m/s^2 of lateral acceleration (roll gradient,
+            ~5 deg/g).
+        wobble_deg: standard deviation of the road-induced pitch and roll, each.
+        wobble_period_s: (min, max) periods of the wobble's components.
+    """
+
+    pitch_deg_per_mps2: float = 0.3
+    roll_deg_per_mps2: float = 0.5
+    wobble_deg: float = 0.25
+    wobble_period_s: tuple[float, float] = (1.0, 4.0)
+
+
+def body_motion(
+    times_s: np.ndarray,
+    speed_mps: np.ndarray,
+    heading: np.ndarray,
+    motion: BodyMotion,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(pitch, roll) in radians per frame, in ``SensorModel``'s convention (Ry(pitch) Rx(roll)).
+
+    Pitch is positive nose down (braking: Ry(+) turns +x down); roll is positive left side up
+    (Rx(+) turns +y up), the outward roll of a left-hand curve.
+
+    Args:
+        times_s: (n,) frame times.
+        speed_mps: (n,) speed at each frame.
+        heading: (n,) yaw at each frame (unwrapped or not).
+        motion: the suspension's parameters.
+        rng: a generator of its own (the wobble's phases and periods).
+    """
+    n = len(times_s)
+    if n < 2:
+        return np.zeros(n), np.zeros(n)
+    accel = np.gradient(speed_mps, times_s)
+    yaw_rate = np.gradient(np.unwrap(heading), times_s)
+    lateral = speed_mps * yaw_rate  # v^2 kappa: positive in a left-hand curve
+    pitch = -np.radians(motion.pitch_deg_per_mps2) * accel
+    roll = np.radians(motion.roll_deg_per_mps2) * lateral
+    for out in (pitch, roll):
+        k = 3
+        periods = rng.uniform(*motion.wobble_period_s, size=k)
+        phases = rng.uniform(0.0, 2.0 * np.pi, size=k)
+        wave = np.sin(2.0 * np.pi * times_s[:, None] / periods + phases).sum(axis=1)
+        # k unit sines have variance k / 2.
+        out += np.radians(motion.wobble_deg) * wave / np.sqrt(k / 2.0)
+    return pitch, roll
 
 
 def ego_trajectory(
@@ -176,6 +246,8 @@ def ego_trajectory(
     dt_s: float,
     speed_mps: float,
     rng: np.random.Generator,
+    motion: BodyMotion | None = None,
+    body_rng: np.random.Generator | None = None,
 ) -> EgoTrajectory:
     """Ego poses along a lane with a smoothly varying speed (+-10 %).
 
@@ -187,6 +259,9 @@ def ego_trajectory(
         dt_s: time between frames.
         speed_mps: mean speed.
         rng: the world's generator.
+        motion: the body's motion on its suspension (None: a level body).
+        body_rng: the body motion's own generator (so that adding it leaves the world's draws
+            as they were); default a fixed seed.
     """
     t = np.arange(n_frames, dtype=np.float64) * dt_s
     phase, period = rng.uniform(0, 2 * np.pi), rng.uniform(6.0, 14.0)
@@ -194,4 +269,12 @@ def ego_trajectory(
     s = s_start_m + np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * dt_s)])
     xy, heading = line.offset_at(s, lateral_m)
     poses = np.stack([pose_2d(xy[i], heading[i]) for i in range(n_frames)])
-    return EgoTrajectory(t, poses, lateral_m, s)
+    if motion is None:
+        return EgoTrajectory(t, poses, lateral_m, s)
+    pitch, roll = body_motion(
+        t, speed, heading, motion, body_rng if body_rng is not None else np.random.default_rng(0)
+    )
+    tilt = np.zeros((n_frames, 4, 4))
+    tilt[:, 3, 3] = 1.0
+    tilt[:, :3, :3] = [rot_y(p) @ rot_x(r) for p, r in zip(pitch, roll, strict=True)]
+    return EgoTrajectory(t, poses, lateral_m, s, poses @ tilt)

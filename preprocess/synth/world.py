@@ -1124,6 +1124,9 @@ class _Builder:
             self.dt,
             self.speed,
             rng,
+            sty.body,
+            # Its own stream: the world's other draws stay as they were without it.
+            np.random.default_rng(np.random.SeedSequence([int(self.seed), 0xB0D7])),
         )
         ego_xy = self.ego.T_world_ego[:, :2, 3]
         dense = Polyline(ego_xy).resampled(1.0) if len(ego_xy) > 1 else ego_xy

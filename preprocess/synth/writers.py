@@ -67,6 +67,8 @@ class FrameRecord:
         moving: (H, N) bool moving flag of each slot's hit.
         cuboids: list of dicts for the thing objects in range (PandaSet, nuScenes), see
             ``frame_cuboids``.
+        T_world_body: (4, 4) pose of the body the sensor rides on (T_world_ego tilted by its
+            pitch and roll); None: level, T_world_ego.
     """
 
     index: int
@@ -76,6 +78,7 @@ class FrameRecord:
     instance: np.ndarray
     moving: np.ndarray
     cuboids: list[dict]
+    T_world_body: np.ndarray | None = None
 
 
 @dataclass
@@ -458,8 +461,9 @@ class NuScenesWriter:
                 "translation": [float(v) for v in T_global_ego[:3, 3]],
             }
         )
-        # Boxes through the written ego pose, so that they sit on the points the devkit
-        # places with ego_pose @ calibrated_sensor.
+        # Boxes in the global frame of the written ego pose: a parked car's box stays put, as
+        # annotations do. The points the devkit places with ego_pose @ calibrated_sensor miss
+        # the body's pitch and roll (as real nuScenes points do): up to a few cm off a box.
         T_global_world = T_global_ego @ inverse(T)
         points_of = dict(zip(hit_ids.tolist(), hit_counts.tolist(), strict=True))
         for c in rec.cuboids:

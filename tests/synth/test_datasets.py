@@ -32,8 +32,12 @@ def test_readers_read_it_and_poses_match_the_groundtruth(tiny, fmt):
     assert gt.attrs["complete"] and gt.attrs["schema"] == GT_SCHEMA
     assert gt.attrs["conventions"] == CONVENTIONS
     T_dw = gt["T_dataset_world"][0]
+    T_ego_source = PRESETS[TINY[fmt][1]].T_level_sensor()
     for i, scan in enumerate(scans[0]):
-        np.testing.assert_allclose(scan.T_world_sensor, T_dw @ gt["T_world_source"][i], atol=1e-6)
+        expected = T_dw @ gt["T_world_source"][i]
+        if fmt == "nuscenes":  # ego_pose is 2-D: the body's pitch and roll are not in it
+            expected = T_dw @ gt["T_world_ego"][i] @ T_ego_source
+        np.testing.assert_allclose(scan.T_world_sensor, expected, atol=1e-6)
         assert scan.semantic is not None and scan.instance is not None
         assert CHALLENGE16.thing_mask()[scan.semantic[scan.instance > 0]].all()
         assert (
