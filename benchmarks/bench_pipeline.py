@@ -4,8 +4,13 @@
         A synthetic kitti (hdl64, suburban) -> nuscenes (hdl32, urban) pair generated with
         adaptlps.preprocess.synth under data/bench/ (once), the whole ``virtual-scans`` run from
         an empty cache: virtual scans per second (amortised, map and everything else included),
-        seconds per stage, peak memory of the processes; then every stage again in this process
-        for its CPU milliseconds per scan.
+        seconds per stage, peak memory of the processes (each one's, and the sum of all of them
+        at once, sampled); then every stage again in this process for its CPU milliseconds per
+        scan (--skip-stage-cpu leaves that out).
+
+    python benchmarks/bench_pipeline.py throughput --frames 4500 --skip-stage-cpu
+        The same end to end on a KITTI-00-length sequence of the synthetic world: the peak of
+        all processes at once is what a 2-worker ``virtual-scans`` needs (target <= 12 GB).
 
     python benchmarks/bench_pipeline.py memory [--scans 4500]
         The static map of a KITTI-00-scale sequence (4,500 hdl64 scans, ~3.7 km with loops),
@@ -133,7 +138,7 @@ def throughput(args) -> dict:
         cfg = load_config(bench_config(root, out, args.workers, args.chunk))
         cpu0 = cpu_seconds()
         t0 = time.perf_counter()
-        with make_executor(cfg.run.workers) as ex:
+        with TreeRss() as tree, make_executor(cfg.run.workers) as ex:
             report = Pipeline(cfg, ex, progress=False).virtual_scans(cfg.pair())
         total = time.perf_counter() - t0
         cpu = cpu_seconds() - cpu0  # the pool's workers have exited: their time is counted
@@ -151,10 +156,13 @@ def throughput(args) -> dict:
             "stage_wall_s": report.seconds,
             "peak_rss_parent_mb": peak_rss_mb(),
             "peak_rss_worker_mb": children,
+            # What the run held at once (main process and workers), sampled every 0.5 s.
+            "peak_rss_all_processes_mb": tree.peak_mb,
             "cpu_count": os.cpu_count(),
             "load_avg_1min": os.getloadavg()[0],
         }
-        result["stage_cpu_ms_per_scan"] = stage_cpu(cfg, args.frames)
+        if not args.skip_stage_cpu:
+            result["stage_cpu_ms_per_scan"] = stage_cpu(cfg, args.frames)
     finally:
         shutil.rmtree(out, ignore_errors=True)
     return result
@@ -399,6 +407,56 @@ def memory(args) -> dict:
     }
 
 
+class TreeRss:
+    """The peak of this process's and all its descendants' summed resident sets, sampled.
+
+    ``ru_maxrss`` gives each process's own peak, not what they held at the same moment; a pool
+    of workers needs the concurrent sum. Sampled every ``every_s`` from /proc (Linux).
+    """
+
+    def __init__(self, every_s: float = 0.5):
+        import threading
+
+        self.every_s, self.peak_mb, self._stop = every_s, 0.0, threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.every_s):
+            self.peak_mb = max(self.peak_mb, sum(map(_rss_mb, _tree(os.getpid()))))
+
+
+def _tree(pid: int) -> list[int]:
+    """pid and its descendants (from /proc/*/stat's parent field)."""
+    parent = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                parent[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    out, frontier = [pid], [pid]
+    while frontier:
+        frontier = [c for c, p in parent.items() if p in frontier]
+        out += frontier
+    return out
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        with open(f"/proc/{pid}/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
 def current_rss_mb() -> float:
     """This process's resident set now (not its peak)."""
     with open("/proc/self/statm") as f:
@@ -486,6 +544,9 @@ def main() -> None:
     t.add_argument("--target-frames", type=int, default=20)
     t.add_argument("--workers", type=int, default=2)
     t.add_argument("--chunk", type=int, default=25)
+    t.add_argument(
+        "--skip-stage-cpu", action="store_true", help="only the run (e.g. --frames 4500 for memory)"
+    )
     t.add_argument("--json", default=None)
     m = sub.add_parser("memory")
     m.add_argument("--scans", type=int, default=4500)
