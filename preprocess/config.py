@@ -87,6 +87,10 @@ class PoseConfig:
         max_height_deviation_m: a plane more than this far from the sequence's median height is
             implausible (it fitted a sidewalk, a car roof, ...).
         seed: RANSAC seed; scan ``frame`` uses ``seed + frame``.
+        refine_planar_poses: where a format's poses are 2-D (nuScenes' ego_pose: z = 0, no roll
+            or pitch), give each scan the height, roll and pitch its road plane measures
+            (``poses.refine_planar_poses``): the static map is then built from scans whose
+            body motion is undone instead of smeared in.
     """
 
     DEPRECATED_KEYS: ClassVar[dict[str, str]] = {"target_height_m": "corrected_height_m"}
@@ -108,6 +112,7 @@ class PoseConfig:
     max_height_m: float = 5.0
     max_height_deviation_m: float = 0.3
     seed: int = 0
+    refine_planar_poses: bool = True
 
     def __post_init__(self):
         _positive(

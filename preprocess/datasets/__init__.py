@@ -47,9 +47,13 @@ class Reader(Protocol):
         root: the dataset root.
         sequence: the sequence name.
         has_poses: False when the sequence is read with identity poses (no pose files).
+        planar_poses: the format's poses are 2-D (x, y, yaw; nuScenes' ego_pose): they lack
+            the sensor's height, roll and pitch changes, which the pose stage then recovers
+            from each scan's road plane (``[pose] refine_planar_poses``).
     """
 
     sensor: ClassVar[str]
+    planar_poses: ClassVar[bool]
     root: Path
     sequence: str
     has_poses: bool

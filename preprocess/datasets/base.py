@@ -8,6 +8,7 @@ import re
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -26,6 +27,7 @@ class SequenceReader:
     root: Path
     sequence: str
     has_poses: bool = True
+    planar_poses: ClassVar[bool] = False
 
     def __len__(self) -> int:  # pragma: no cover - every subclass overrides
         raise NotImplementedError

@@ -492,6 +492,8 @@ class NuScenesReader(SequenceReader):
     """
 
     sensor = "hdl32"
+    # ego_pose comes from a 2-D map localisation: z = 0, and the body's roll and pitch are absent.
+    planar_poses = True
 
     def __init__(
         self,

@@ -9,6 +9,11 @@ median plane instead; how many did is stored in the stage's attributes.
 
 The stage's statistics (median height and road normal) are also the *estimated mounting* of a
 dataset's sensor, used to mount the virtual target sensor (see ``mounting_estimate``).
+
+Formats whose poses are 2-D (nuScenes: ego_pose has z = 0 and no roll or pitch) get their
+height, roll and pitch from the same road planes (``refine_planar_poses``): the stage's
+``T_world_sensor``, which the map and the ray casting use, is then the refined pose, and the
+reader's own is kept as ``T_world_sensor_reader``.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import zarr
 
 from adaptlps.preprocess.cache import StageOutput, StageSpec, cached_stage, remove_parts
 from adaptlps.preprocess.config import PoseConfig
+from adaptlps.preprocess.datasets import reader_class
 from adaptlps.preprocess.stages.graph import PART, Stage
 from adaptlps.preprocess.stages.job import Job
 from adaptlps.preprocess.stages.parts import parts_dir, run_part
@@ -29,7 +35,7 @@ from adaptlps.shared.errors import DataError
 from adaptlps.shared.estimation import RoadPlane, fit_road_plane
 from adaptlps.shared.store import write_array
 
-VERSION = 3
+VERSION = 4
 REFINE_POINTS = 20000
 
 
@@ -181,6 +187,56 @@ def correct_poses(
     return PoseCorrection(T, used_n, used_h, plausible, median_normal, median_height)
 
 
+def refine_planar_poses(
+    T_world_sensor: np.ndarray, T_corrected_sensor: np.ndarray, height_m: np.ndarray
+) -> np.ndarray:
+    """Sensor poses with the height, roll and pitch that 2-D poses lack, from the road planes.
+
+    2-D poses (x, y, yaw) put every sensor at its nominal mounting on a level body, while the
+    body pitches, rolls and heaves on its suspension: 0.5 deg of pitch puts a wall 30 m away
+    0.26 m off in the static map. Each scan's road plane measures the sensor's tilt and height
+    relative to the road. The refined pose keeps the reader's horizontal position and heading
+    and sets the rest so that every scan's road plane lies level at one height in the world:
+    the road-following frame (the road's own grade is not observable from the planes, and on a
+    grade of constant slope this frame is exact up to that slope).
+
+    Args:
+        T_world_sensor: (N, 4, 4) the reader's poses (2-D).
+        T_corrected_sensor: (N, 4, 4) the pose stage's corrections (level, road below).
+        height_m: (N,) the sensor's height above its road plane, per scan.
+
+    Returns:
+        (N, 4, 4) refined T_world_sensor. The road lies at the reader poses' median sensor
+        height less the median measured height, so an average scan keeps its height.
+    """
+    T_raw = np.asarray(T_world_sensor, np.float64)
+    T_c = np.asarray(T_corrected_sensor, np.float64)
+    h = np.asarray(height_m, np.float64)
+    n = len(T_raw)
+    if n == 0:
+        return T_raw.copy()
+
+    def heading(R):
+        return np.arctan2(R[:, 1, 0], R[:, 0, 0])
+
+    # T_road_sensor: the sensor in a level frame on the road below it (road at z = 0).
+    T_road = T_c.copy()
+    T_road[:, 2, 3] = h
+    R_c = T_c[:, :3, :3]
+    # Keep the sensor's heading: the level frame's yaw is the reader's less the correction's.
+    yaw = heading(T_raw[:, :3, :3]) - heading(R_c)
+    c, s = np.cos(yaw), np.sin(yaw)
+    Y = np.zeros((n, 4, 4))
+    Y[:, 0, 0], Y[:, 0, 1], Y[:, 1, 0], Y[:, 1, 1] = c, -s, s, c
+    Y[:, 2, 2] = Y[:, 3, 3] = 1.0
+    road_z = float(np.median(T_raw[:, 2, 3]) - np.median(h))
+    Y[:, 2, 3] = road_z
+    T = Y @ T_road
+    # The sensor's horizontal position is the reader's (the localisation measures it).
+    T[:, :2, 3] = T_raw[:, :2, 3]
+    return T
+
+
 def tilt_from_normal(normal: np.ndarray) -> tuple[float, float]:
     """(roll_deg, pitch_deg) of a sensor, in SensorModel's convention, from its road normal.
 
@@ -247,9 +303,11 @@ def run_pose_part(job: Job, start: int, stop: int) -> None:
 def run_pose(job: Job) -> StageOutput:
     """The pose stage of a sequence: planes of every scan (parts), then the corrections.
 
-    Arrays: frame, timestamp, T_world_sensor, normal and offset (RANSAC), ok, inlier_ratio,
+    Arrays: frame, timestamp, T_world_sensor (refined where the format's poses are 2-D),
+    T_world_sensor_reader (the reader's), normal and offset (RANSAC), ok, inlier_ratio,
     plausible, used_normal, used_height_m, T_corrected_sensor, T_world_corrected. Stats: n_scans,
-    n_fallback, fallback_frames, median_height_m, median_normal, roll_deg, pitch_deg.
+    n_fallback, fallback_frames, median_height_m, median_normal, roll_deg, pitch_deg,
+    planar_poses_refined.
     """
     spec = pose_spec(job)
     if spec.is_current():
@@ -263,15 +321,21 @@ def run_pose(job: Job) -> StageOutput:
         def cat(name):
             return np.concatenate([p[name][:] for p in parts])
 
-        frame, T_world = cat("frame"), cat("T_world_sensor")
+        frame, T_reader = cat("frame"), cat("T_world_sensor")
         normal, offset, ok = cat("normal"), cat("offset"), cat("ok")
         ratio = cat("inlier_ratio")
-        result = correct_poses(normal, offset, ok, job.stages.pose, job.where(), ratio)
+        cfg = job.stages.pose
+        result = correct_poses(normal, offset, ok, cfg, job.where(), ratio)
+        refined = cfg.refine_planar_poses and reader_class(job.dataset.format).planar_poses
+        T_world = T_reader
+        if refined:
+            T_world = refine_planar_poses(T_reader, result.T_corrected_sensor, result.height_m)
         T_world_corrected = T_world @ np.linalg.inv(result.T_corrected_sensor)
         for name, data, dims in (
             ("frame", frame, ("scan",)),
             ("timestamp", cat("timestamp"), ("scan",)),
             ("T_world_sensor", T_world, ("scan", "i", "j")),
+            ("T_world_sensor_reader", T_reader, ("scan", "i", "j")),
             ("normal", normal, ("scan", "xyz")),
             ("offset", offset, ("scan",)),
             ("ok", ok, ("scan",)),
@@ -292,6 +356,7 @@ def run_pose(job: Job) -> StageOutput:
             "median_normal": result.median_normal.tolist(),
             "roll_deg": roll,
             "pitch_deg": pitch,
+            "planar_poses_refined": bool(refined),
         }
 
     out = cached_stage(spec, compute)

@@ -151,3 +151,59 @@ def test_real_pandaset_road_at_the_default_settings(real_root):
     # 60 hypotheses and the tight band's share, which the parked cars' roofs or the share check
     # failed. A sequence needs one plausible scan.
     assert np.mean(hits) >= 0.65
+
+
+def test_planar_poses_get_the_tilt_and_height_their_road_planes_measure():
+    from adaptlps.preprocess.stages.poses import refine_planar_poses
+    from adaptlps.shared.estimation import RoadPlane
+    from adaptlps.shared.geometry import make_pose, rot_x, rot_y, rot_z
+
+    rng = np.random.default_rng(3)
+    n, h0 = 40, 1.84
+    mount = preset("hdl32").with_(mounting_height_m=h0, roll_deg=0.4, pitch_deg=-0.7)
+    T_mount = mount.T_level_sensor()
+    yaw = np.cumsum(rng.normal(0, 0.05, n))
+    xy = np.cumsum(np.c_[np.cos(yaw), np.sin(yaw)] * 5.0, axis=0)
+    pitch, roll = np.radians(rng.normal(0, 0.6, (2, n)))
+    heave = rng.normal(0, 0.02, n)
+    T_true, T_raw = [], []
+    for i in range(n):
+        T_ego = make_pose(rot_z(yaw[i]), np.r_[xy[i], 0.0])
+        T_body = T_ego @ make_pose(rot_y(pitch[i]) @ rot_x(roll[i]), np.r_[0.0, 0.0, heave[i]])
+        T_true.append(T_body @ T_mount)
+        T_raw.append(T_ego @ T_mount)  # 2-D: no pitch, roll or heave
+    T_true, T_raw = np.stack(T_true), np.stack(T_raw)
+    # The road (z = 0) as each true sensor sees it.
+    normal = np.stack([T[:3, :3].T @ np.r_[0.0, 0.0, 1.0] for T in T_true])
+    height = T_true[:, 2, 3]
+    T_c = np.stack(
+        [
+            RoadPlane(nm, float(hh), 1.0, 0).correction()
+            for nm, hh in zip(normal, height, strict=True)
+        ]
+    )
+
+    refined = refine_planar_poses(T_raw, T_c, height)
+
+    def tilt_error_deg(T):
+        up = np.einsum("nij,j->ni", T[:, :3, :3], [0.0, 0.0, 1.0])
+        up_true = np.einsum("nij,j->ni", T_true[:, :3, :3], [0.0, 0.0, 1.0])
+        return np.degrees(np.arccos(np.clip((up * up_true).sum(1), -1, 1)))
+
+    assert tilt_error_deg(T_raw).mean() > 0.5  # what 2-D poses miss
+    assert tilt_error_deg(refined).max() < 0.01
+    R_err = np.einsum("nji,njk->nik", refined[:, :3, :3], T_true[:, :3, :3])
+    assert (
+        np.degrees(np.arccos(np.clip((np.trace(R_err, axis1=1, axis2=2) - 1) / 2, -1, 1))).max()
+        < 0.05
+    )
+    np.testing.assert_allclose(refined[:, :2, 3], T_raw[:, :2, 3])  # the localisation's x, y
+    # Heights: the true ones up to one offset (the median heave), the road level.
+    dz = refined[:, 2, 3] - T_true[:, 2, 3]
+    assert np.ptp(dz) < 1e-9 and abs(np.median(dz)) < 0.02
+
+
+def test_only_formats_with_2d_poses_are_refined():
+    from adaptlps.preprocess.datasets import READERS
+
+    assert {f for f, cls in READERS.items() if cls.planar_poses} == {"nuscenes"}
