@@ -3,8 +3,9 @@
 # (hdl64), an urban target in nuScenes format (hdl32) and a third in PandaSet format (pandar64),
 # each with its ground-truth store. Scale: DEMO_SEQUENCES / DEMO_FRAMES (per dataset), e.g.
 #   DEMO_SCALE=4 scripts/demo-data.sh     # four times the frames
-# A dataset is regenerated only when its completion stamp is missing, so an interrupted run
-# resumes; a failed generator fails the script.
+# A dataset is regenerated only when its completion stamp is missing or was written by other
+# generator code (the stamp holds a hash of the world's sources), so an interrupted run resumes
+# and a changed world is not silently reused; a failed generator fails the script.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
@@ -12,13 +13,20 @@ OUT=${DEMO_DIR:-data/demo}
 SCALE=${DEMO_SCALE:-1}
 mkdir -p "$OUT"
 
+# The generator's code: the synthetic world, its writers, and the sensor and label definitions.
+WORLD=$(cat preprocess/synth/*.py shared/sensors.py shared/labels.py | sha256sum | cut -c1-16)
+
 gen() {  # name style sensor format sequences frames seed
   local name=$1 dir="$OUT/$1" stamp="$OUT/.$1.complete"
-  [ -f "$stamp" ] && { echo "demo-data: $dir is up to date"; return 0; }
-  rm -rf "$dir"
+  local want="world=$WORLD args=$2,$3,$4,$5,$(( $6 * SCALE )),$7"
+  if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
+    echo "demo-data: $dir is up to date"
+    return 0
+  fi
+  rm -rf "$dir" "$stamp"
   "$BIN/adaptlps-synth" "$dir" --style "$2" --sensor "$3" --format "$4" \
     --sequences "$5" --frames $(( $6 * SCALE )) --seed "$7" --quiet
-  touch "$stamp"
+  echo "$want" > "$stamp"
   echo "demo-data: wrote $dir"
 }
 
