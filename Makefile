@@ -35,7 +35,7 @@ virtual-scans: $(SETUP) $(if $(filter $(DEMO_NAMES),$(SRC) $(TGT)),demo-data)
 shards: $(SETUP) $(if $(filter $(DEMO_NAMES),$(DATASET)),demo-data)
 	$(BIN)/adaptlps-preprocess shards --dataset $(DATASET) --workers $(WORKERS)
 
-# The paper's tables on synthetic pairs -> reports/benchmark.md (~1.5 h on 2 cores; pairs and
+# The paper's tables on synthetic pairs -> reports/benchmark.md (~4-5 h on 2 cores; pairs and
 # scale in pipelines.toml [benchmark]); the quick variant: one pair, one seed, <= 20 min.
 benchmark: $(SETUP)
 	$(BIN)/adaptlps-benchmark run --workers $(WORKERS)

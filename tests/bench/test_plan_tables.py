@@ -1,4 +1,5 @@
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -78,7 +79,7 @@ def test_bad_benchmark_tables(tmp_path):
     bad.write_text(base.replace("ablation = true", "ablations = true"))
     with pytest.raises(ConfigError, match="unknown key.*ablations"):
         load_benchmark(bad)
-    bad.write_text(base.replace("adapt_steps = 80", "adapt_steps = 0"))
+    bad.write_text(re.sub(r"(?m)^adapt_steps = \d+", "adapt_steps = 0", base, count=1))
     with pytest.raises(ConfigError, match="adapt_steps must be at least 1"):
         load_benchmark(bad)
     bad.write_text("[run]\n")
@@ -142,8 +143,9 @@ def test_settings_keys_are_train_config_fields(full):
 def test_fine_tuning_runs_get_the_adapt_settings(full):
     for run in full.runs:
         tuned = bool(run.init_from)
-        # every run takes [benchmark.train]; fine-tuning adds [benchmark.adapt] on top
-        assert run.settings.get("optimizer") == "adamw", run.name
+        # every run takes [benchmark.train] (SGD from scratch); fine-tuning adds
+        # [benchmark.adapt] on top (AdamW at 5e-4)
+        assert run.settings.get("optimizer") == ("adamw" if tuned else "sgd"), run.name
         assert (run.settings.get("lr") == 5e-4) == tuned, run.name
 
 
