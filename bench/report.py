@@ -66,6 +66,16 @@ def _store_sizes(stores: list, plan: Plan) -> list[str]:
     return lines
 
 
+def _run_commits(runs_dir: Path, plan) -> list[str]:
+    # The commits that trained the finished runs (their result.json), short form.
+    shas = set()
+    for run in plan.runs:
+        path = runs_dir / run.name / "result.json"
+        if path.exists():
+            shas.add(json.loads(path.read_text()).get("git_sha") or "unknown")
+    return sorted(s[:10] for s in shas)
+
+
 def _store_commits(stores: list) -> list[str]:
     # The commits that wrote the shard stores (their provenance attrs), short form.
     shas = {s.attrs.get("provenance", {}).get("git_sha") for s in stores}
@@ -361,10 +371,13 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
 
     stores = find_shards(shards_dir) if shards_dir.is_dir() else []  # opened once, used thrice
     commits = _store_commits(stores)
+    trained = _run_commits(runs_dir, plan)
     L.append(
         f"- **Code:** this report was written at commit {(git_sha() or 'unknown')[:10]}"
-        + (f"; the shard stores were written at {', '.join(commits)}." if commits else ".")
-        + " A later commit may give other numbers: `make benchmark` reruns what changed."
+        + (f"; the shard stores were written at {', '.join(commits)}" if commits else "")
+        + (f"; the runs were trained at {', '.join(trained)}" if trained else "")
+        + ". A later commit may give other numbers: `make benchmark` recomputes the stages whose"
+        " inputs changed, and skips finished runs (remove the runs folder to train them again)."
     )
     sizes = _store_sizes(stores, plan)
     if sizes:

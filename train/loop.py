@@ -20,6 +20,7 @@ from tqdm import tqdm
 from adaptlps.shared.errors import AdaptLPSError, ConfigError, DataError
 from adaptlps.shared.jsonio import to_jsonable
 from adaptlps.shared.labels import LabelSpace
+from adaptlps.shared.store import git_sha
 from adaptlps.train import distributed as dist
 from adaptlps.train.adapt import build_adapter
 from adaptlps.train.calibration import target_batch_norm
@@ -292,9 +293,9 @@ def train(
         initial = torch.load(initial_path, map_location="cpu", weights_only=True)
         result.learning = learning_report(cfg.method, history, initial, model.state_dict())
     if rank == 0 and (step == total_steps or stopped_early):
-        (out_dir / "result.json").write_text(
-            json.dumps(to_jsonable(result.__dict__, strict=True), indent=2)
-        )
+        # The commit that trained it, so that a report can say which code made its numbers.
+        record = {**to_jsonable(result.__dict__, strict=True), "git_sha": git_sha()}
+        (out_dir / "result.json").write_text(json.dumps(record, indent=2))
     dist.close(own_group)
     return result
 

@@ -67,6 +67,7 @@ def test_source_only_adaptlps_and_oracle_runs_make_table_2(tmp_path, write_store
     table2 = report.split("## Table II")[1].split("\n## ")[0]
     code = next(line for line in report.splitlines() if line.startswith("- **Code:**"))
     assert "shard stores were written at" in code  # the commits that wrote them, from attrs
+    assert "runs were trained at" in code  # and those that trained the runs (result.json)
     rows = {line.split(" | ")[0].strip("| "): line for line in table2.splitlines() if "|" in line}
     metrics = {k: v.rsplit("|", 2)[0] for k, v in rows.items()}  # the gap closed may be n/a
     assert "n/a" not in metrics["AdaptLPS"] and "n/a" not in metrics["Target oracle"]

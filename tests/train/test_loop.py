@@ -160,6 +160,8 @@ def test_checkpoint_round_trip_and_evaluation(full_run, shards_dir):
     assert evaluated["metrics"]["PQ"] == pytest.approx(logged["PQ"], abs=1e-12)
     assert evaluated["metrics"]["mIoU"] == pytest.approx(logged["mIoU"], abs=1e-12)
     assert (result.out_dir / "best.pt").is_file() and (result.out_dir / "result.json").is_file()
+    # The commit that trained it (what a benchmark report cites).
+    assert json.loads((result.out_dir / "result.json").read_text())["git_sha"]
 
 
 def test_checkpoint_from_another_config_is_refused(full_run, shards_dir):
