@@ -81,8 +81,10 @@ class PoseConfig:
         below_weight: a RANSAC hypothesis scores its inliers less this many times the points
             below it (the road is the lowest extensive surface; see
             ``adaptlps.shared.estimation.fit_road_plane``); 0: inliers only.
-        min_inlier_ratio: a plane holding a smaller share of the candidate points is
-            implausible (a horizontal slice through walls, not a road).
+        min_inlier_ratio: a plane whose support (``estimate_road_plane``: the share of the
+            candidate points in its band, less those in the band above it) is smaller is
+            implausible: a horizontal slice through walls has 0, real streets 0.19-0.58
+            (PandaSet 002, SemanticKITTI 00), the synthetic urban PandaSet street 0.04-0.21.
         min_height_m, max_height_m: a plane outside this height below the sensor is implausible.
         max_height_deviation_m: a plane more than this far from the sequence's median height is
             implausible (it fitted a sidewalk, a car roof, ...).
@@ -107,7 +109,7 @@ class PoseConfig:
     max_radius_m: float = 40.0
     min_inliers: int = 50
     below_weight: float = 1.0
-    min_inlier_ratio: float = 0.15
+    min_inlier_ratio: float = 0.02
     min_height_m: float = 0.3
     max_height_m: float = 5.0
     max_height_deviation_m: float = 0.3

@@ -154,8 +154,8 @@ def correct_poses(
     plausible = np.asarray(ok, bool) & np.isfinite(heights)
     plausible &= (heights >= cfg.min_height_m) & (heights <= cfg.max_height_m)
     if inlier_ratio is not None:
-        # A horizontal slice through walls also gathers inliers; a road holds a good share of
-        # the points below the sensor (0.3-0.65 in real and synthetic scans; walls alone: <0.1).
+        # A horizontal slice through walls also gathers inliers, but no more than the slab
+        # above it: its support is 0, a road's is positive (see min_inlier_ratio).
         plausible &= np.asarray(inlier_ratio) >= cfg.min_inlier_ratio
     if not plausible.any():
         raise DataError(

@@ -84,9 +84,23 @@ def test_low_inlier_share_is_implausible():
         np.full(3, 1.7),
         np.ones(3, bool),
         cfg,
-        inlier_ratio=np.array([0.5, 0.05, 0.4]),
+        inlier_ratio=np.array([0.5, 0.01, 0.4]),
     )
     assert res.plausible.tolist() == [True, False, True]
+
+
+def test_a_street_canyon_without_ground_has_no_supported_plane():
+    # Two facades and a far wall, no road: RANSAC finds a level slice through the walls, whose
+    # support is nil (as many wall points above its band as in it).
+    rng = np.random.default_rng(0)
+    n = 20000
+    walls = [
+        np.c_[rng.uniform(-40, 40, n), np.full(n, 6.0), rng.uniform(-1.8, 10, n)],
+        np.c_[rng.uniform(-40, 40, n), np.full(n, -7.0), rng.uniform(-1.8, 10, n)],
+        np.c_[np.full(n, 30.0), rng.uniform(-7, 6, n), rng.uniform(-1.8, 10, n)],
+    ]
+    plane = estimate_road_plane(np.concatenate(walls).astype(np.float32), PoseConfig())
+    assert not plane.ok or plane.inlier_ratio < PoseConfig().min_inlier_ratio
 
 
 def test_scan_without_ground_has_no_plane():
