@@ -12,6 +12,12 @@
         The same end to end on a KITTI-00-length sequence of the synthetic world: the peak of
         all processes at once is what a 2-worker ``virtual-scans`` needs (target <= 12 GB).
 
+        Measured (2 cores shared with other jobs, load 2.5-6): 4,500 suburban hdl64 scans ->
+        hdl32, peak of all processes at once 4.24 GB (main process 1.95 GB, a worker 1.86 GB).
+        The run's times are not a throughput figure: the machine was shared, and the code of the
+        pose stage changed while it ran, so the main process (started before) recomputed the
+        workers' raycast and intensity parts itself; its peak includes that work.
+
     python benchmarks/bench_pipeline.py memory [--scans 4500]
         The static map of a KITTI-00-scale sequence (4,500 hdl64 scans, ~3.7 km with loops),
         scans synthesised on the fly (ground and building walls along a winding road, hit by
