@@ -448,9 +448,9 @@ def _tree(pid: int) -> list[int]:
                 parent[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
             except (OSError, IndexError, ValueError):
                 continue
-    out, frontier = [pid], [pid]
+    out, frontier = [pid], {pid}
     while frontier:
-        frontier = [c for c, p in parent.items() if p in frontier]
+        frontier = {c for c, p in parent.items() if p in frontier}
         out += frontier
     return out
 

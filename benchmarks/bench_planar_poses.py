@@ -4,9 +4,9 @@
 
 A synthetic nuScenes sequence (urban, hdl32, keyframes at 2 Hz) is generated under
 data/bench-planar/ (once). Its ego body pitches, rolls and wobbles on its suspension
-(``synth.trajectory.body_motion``); its ego_pose is 2-D, as the real one. For every scan the
-pose stage's functions fit the road plane, correct the poses and refine the 2-D ones
-(``poses.refine_planar_poses``). Against the ground truth's true sensor pose it prints:
+(``synth.trajectory.body_motion``); its ego_pose is 2-D, as the real one. The pose stage runs
+on it as the pipeline runs it (``poses.run_pose``, into a temporary cache), and its stored poses
+are compared with the ground truth's true sensor pose:
 
 - the tilt error (deg) and height error (m) of the reader's poses and of the refined ones;
 - where each scan's static points land in the world: their displacement from the true
@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +41,19 @@ def ensure_data(root: Path, frames: int, seed: int) -> Path:
     return root
 
 
+def pose_config(folder: Path, root: Path) -> Path:
+    """A pipelines.toml with the dataset (the pair's target is the same folder: only the pose
+    stage of its source runs)."""
+    path = folder / "pipelines.toml"
+    dataset = f'format = "nuscenes"\nroot = "{root}"\nsensor = "hdl32"\nsplit = {{ train = "all" }}'
+    path.write_text(
+        f'[run]\ncache_dir = "{folder / "cache"}"\nshards_dir = "{folder / "shards"}"\n'
+        f"workers = 1\n[datasets.nus]\n{dataset}\n[datasets.other]\n{dataset}\n"
+        '[pairs.nus-to-other]\nsource = "nus"\ntarget = "other"\n'
+    )
+    return path
+
+
 def tilt_deg(T: np.ndarray, T_true: np.ndarray) -> np.ndarray:
     """Angle between the sensors' up axes (deg)."""
     up, up_true = T[:, :3, 2], T_true[:, :3, 2]
@@ -55,13 +69,10 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
 
-    from adaptlps.preprocess.config import PoseConfig
+    from adaptlps.preprocess.config import load_config
     from adaptlps.preprocess.datasets import list_sequences, open_reader
-    from adaptlps.preprocess.stages.poses import (
-        correct_poses,
-        estimate_road_plane,
-        refine_planar_poses,
-    )
+    from adaptlps.preprocess.runner import Pipeline
+    from adaptlps.preprocess.stages.poses import run_pose
     from adaptlps.shared.geometry import transform
     from adaptlps.shared.labels import CHALLENGE16
 
@@ -70,19 +81,15 @@ def main() -> None:
     scans = list(open_reader("nuscenes", root, seq, require_poses=True))
     gt = zarr.open_group(str(root / "groundtruth.zarr"), mode="r")
     T_true = gt["T_dataset_world"][0] @ gt["T_world_source"][:]
-    cfg = PoseConfig()
-    planes = [estimate_road_plane(s.points, cfg, s.frame) for s in scans]
-    corr = correct_poses(
-        np.stack([p.normal for p in planes]),
-        np.array([p.offset for p in planes]),
-        np.array([p.ok for p in planes]),
-        cfg,
-        inlier_ratio=np.array([p.inlier_ratio for p in planes]),
-    )
-    T_reader = np.stack([s.T_world_sensor for s in scans])
-    T_refined = refine_planar_poses(T_reader, corr.T_corrected_sensor, corr.height_m)
+    with tempfile.TemporaryDirectory(prefix="adaptlps-planar-") as tmp:
+        cfg = load_config(pose_config(Path(tmp), root))
+        (job,) = Pipeline(cfg).jobs(cfg.dataset("nus"), cfg.pair("nus-to-other").stages)["train"]
+        out = run_pose(job)
+        T_reader = out.group["T_world_sensor_reader"][:]
+        T_refined = out.group["T_world_sensor"][:]
+        stats = out.attrs["stats"]
+    result = {"scans": len(scans), "fallback_scans": stats["n_fallback"]}
     static = ~CHALLENGE16.thing_mask()
-    result = {"scans": len(scans), "fallback_scans": corr.n_fallback}
     result["true_body_tilt_deg"] = {
         "mean": float(tilt_deg(T_reader, T_true).mean()),
         "max": float(tilt_deg(T_reader, T_true).max()),

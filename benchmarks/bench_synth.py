@@ -73,7 +73,7 @@ def bench_sensor(name: str, frames: int, out: Path) -> dict:
     points = []
     for f in range(frames):
         T_ego = world.ego.T_world_ego[f]
-        T = sensor_pose(spec.sensor, T_ego)
+        T = sensor_pose(spec.sensor, world.ego.body(f))  # as generate_dataset: on the body
         a = time.perf_counter()
         caster._frame_t = None  # force the per-frame rebuild
         caster.set_time(float(world.ego.times_s[f]), T_ego[:3, 3], 200.0)

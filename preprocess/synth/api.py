@@ -300,7 +300,7 @@ def generate_dataset(
                     if format in ("pandaset", "nuscenes")
                     else []
                 )
-                writer.write_frame(FrameRecord(f, t, T_ego, scan, inst, mov, cuboids, T_body))
+                writer.write_frame(FrameRecord(f, t, T_ego, scan, inst, mov, cuboids))
                 t2 = time.perf_counter()
                 timing["simulate"] += t1 - t0
                 timing["write"] += t2 - t1

@@ -167,13 +167,13 @@ class GroundTruthWriter:
             )
         self._next += 1
         self._meta.append((sequence, frame, time_s, T_world_ego, T_world_source))
+        if T_ego_source is None:
+            T_ego_source = inverse(T_world_ego) @ T_world_source
+        # World -> the source's nominal frame (on the level ego).
+        T_source_world = inverse(T_world_ego @ T_ego_source)
         for name, pair in scans.items():
             T = pair[0][0].T_world_sensor
-            if name not in self._poses:
-                T_es = T_ego_source
-                if T_es is None:
-                    T_es = inverse(T_world_ego) @ T_world_source
-                self._poses[name] = inverse(T_es) @ inverse(T_world_ego) @ T
+            self._poses.setdefault(name, T_source_world @ T)
             entry = [T]
             for scan, (sem, inst, mov) in pair:
                 entry.append((scan.range_m, scan.intensity, scan.valid, sem, inst, mov))

@@ -228,8 +228,8 @@ def body_motion(
     lateral = speed_mps * yaw_rate  # v^2 kappa: positive in a left-hand curve
     pitch = -np.radians(motion.pitch_deg_per_mps2) * accel
     roll = np.radians(motion.roll_deg_per_mps2) * lateral
+    k = 3  # sines per wobble
     for out in (pitch, roll):
-        k = 3
         periods = rng.uniform(*motion.wobble_period_s, size=k)
         phases = rng.uniform(0.0, 2.0 * np.pi, size=k)
         wave = np.sin(2.0 * np.pi * times_s[:, None] / periods + phases).sum(axis=1)

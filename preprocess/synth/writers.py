@@ -67,8 +67,6 @@ class FrameRecord:
         moving: (H, N) bool moving flag of each slot's hit.
         cuboids: list of dicts for the thing objects in range (PandaSet, nuScenes), see
             ``frame_cuboids``.
-        T_world_body: (4, 4) pose of the body the sensor rides on (T_world_ego tilted by its
-            pitch and roll); None: level, T_world_ego.
     """
 
     index: int
@@ -78,7 +76,6 @@ class FrameRecord:
     instance: np.ndarray
     moving: np.ndarray
     cuboids: list[dict]
-    T_world_body: np.ndarray | None = None
 
 
 @dataclass
