@@ -5,8 +5,9 @@ Problems like MS-FSOT's: n source and n target feature vectors in d = 128 dimens
 (what the MS-FSOT loss hands the solver); uniform masses; reg_m = 1.
 
 For each n it prints POT (numpy float64, its defaults: stopThr=1e-6, numItermax=1000) and ours
-(torch float32 with all torch threads and with one thread, and float64; default tolerances), each
-the best of --repeat runs, with the max relative plan difference to POT's converged plan (float64,
+in float32 (the CPU's default fused backend with all torch threads and with one thread, and the
+torch backend, the GPU's, on the CPU) and in float64; default tolerances; each the best of
+--repeat runs, with the max relative plan difference to POT's converged plan (float64,
 stopThr=1e-12), i.e. max|P - P_ref| / max|P_ref|. The machine's load average is printed too: on a
 shared 2-core machine other jobs make multi-threaded torch much slower (thread barriers wait for
 time slices), while numpy's element-wise work is single-threaded. Finally it shows POT's float32
@@ -70,8 +71,8 @@ def main() -> None:
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     header = (
         f"{'n':>5} {'reg':>5} | {'POT s':>7} {'it':>4} {'err':>7} | {'ours32 s':>8} {'it':>4} "
-        f"{'err':>7} {'x POT':>6} | {'1 thread':>8} {'x POT':>6} | {'ours64 s':>8} {'it':>4} "
-        f"{'err':>7}"
+        f"{'err':>7} {'x POT':>6} | {'1 thread':>8} {'x POT':>6} | {'torch32':>8} {'x POT':>6} | "
+        f"{'ours64 s':>8} {'it':>4} {'err':>7}"
     )
     print(header)
     print("-" * len(header))
@@ -112,14 +113,15 @@ def main() -> None:
                 row += f" {t_ours:>8.3f} {info.iterations:>4} {err:>7.1e}"
                 if dtype == torch.float32:
                     row += f" {t_pot / t_ours:>6.1f} |"
-                    t_one, _ = best_time(
-                        lambda at=at, ct=ct, reg=reg: sinkhorn_unbalanced(
-                            at, at, ct, reg, args.reg_m, threads=1
-                        ),
-                        args.repeat,
-                        sync,
-                    )
-                    row += f" {t_one:>8.3f} {t_pot / t_one:>6.1f} |"
+                    for kwargs in ({"threads": 1}, {"backend": "torch"}):
+                        t_alt, _ = best_time(
+                            lambda at=at, ct=ct, reg=reg, kw=kwargs: sinkhorn_unbalanced(
+                                at, at, ct, reg, args.reg_m, **kw
+                            ),
+                            args.repeat,
+                            sync,
+                        )
+                        row += f" {t_alt:>8.3f} {t_pot / t_alt:>6.1f} |"
             print(row, flush=True)
     print(f"load average {os.getloadavg()[0]:.2f}")
 

@@ -44,7 +44,7 @@ from adaptlps.shared.errors import ConfigError
 from adaptlps.shared.labels import label_space
 from adaptlps.train.calibration import DomainStatistics
 from adaptlps.train.config import ADAPT_METHODS, NO_ADAPTER, TrainConfig
-from adaptlps.train.ot import fsot_cost, ms_fsot_loss
+from adaptlps.train.ot import fsot_feature_cost, ms_fsot_loss
 from adaptlps.train.sampling import (
     curriculum_sample,
     downsample_labels,
@@ -515,7 +515,7 @@ class Adapter(nn.Module):
             a = self._samples(src_sem, src_inst, src_batch["mask"], size, progress)
             b = self._samples(tgt_sem, tgt_inst, tgt_batch["mask"], tuple(ft.shape[-2:]), progress)
             costs.append(
-                fsot_cost(
+                fsot_feature_cost(
                     _gather(fs, a.index),
                     _gather(ft, b.index),
                     _gather(ps, a.index),

@@ -43,15 +43,18 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from adaptlps.shared.errors import AdaptLPSError
 from adaptlps.train.config import OT_REG_TYPES
 
 __all__ = [
+    "FeatureCost",
     "MSFSOTResult",
     "SinkhornInfo",
     "fsot_cost",
+    "fsot_feature_cost",
     "ms_fsot_loss",
     "sinkhorn_unbalanced",
     "squared_distances",
@@ -121,6 +124,7 @@ def sinkhorn_unbalanced(
     threads: int | None = None,
     return_info: bool = False,
     reg_type: str = "entropy",
+    backend: str = "auto",
 ) -> torch.Tensor | tuple[torch.Tensor, SinkhornInfo]:
     """Entropic unbalanced OT plan (POT's ``sinkhorn_unbalanced``, ``reg_type`` as there).
 
@@ -145,6 +149,9 @@ def sinkhorn_unbalanced(
         on_fail: what to do when ``max_iter`` is reached before ``tol``: "warn" (a RuntimeWarning,
             the plan is still a valid non-negative finite plan), "raise" (AdaptLPSError) or
             "ignore".
+        backend: "fused" (CPU only: one compiled pass over the matrix per iteration, see
+            ``ot_cpu``), "torch" (torch operations, two matrix-vector products per iteration; any
+            device) or "auto" (fused on the CPU, torch elsewhere). Both reach the same plan.
         threads: CPU threads for the matrix passes (default: torch.get_num_threads()). The
             O(n) vector steps always run on one thread: each parallel region costs a thread
             barrier, and on a busy machine a barrier waits for a time slice (measured: exp of a
@@ -176,7 +183,13 @@ def sinkhorn_unbalanced(
         raise ValueError(f"on_fail must be warn, raise or ignore, got {on_fail!r}")
     if reg_type not in OT_REG_TYPES:
         raise ValueError(f"reg_type must be one of {OT_REG_TYPES}, got {reg_type!r}")
+    if backend not in ("auto", "fused", "torch"):
+        raise ValueError(f"backend must be auto, fused or torch, got {backend!r}")
     a, b, cost = (torch.as_tensor(x) for x in (a, b, cost))
+    if backend == "fused" and cost.device.type != "cpu":
+        raise ValueError(f"the fused backend runs on the CPU, the cost is on {cost.device}")
+    fused = backend == "fused" or (backend == "auto" and cost.device.type == "cpu")
+    solve = _solve_fused if fused else _solve
     unbatched = cost.dim() == 2
     if unbatched:
         a, b, cost = a[None], b[None], cost[None]
@@ -197,20 +210,20 @@ def sinkhorn_unbalanced(
         raise AdaptLPSError("sinkhorn_unbalanced: the cost has non-finite entries")
 
     with torch.no_grad():
-        a = a.detach().to(dtype)
-        b = b.detach().to(dtype)
-        cost = cost.detach().to(dtype)
+        a = a.detach().to(dtype).contiguous()
+        b = b.detach().to(dtype).contiguous()
+        cost = cost.detach().to(dtype).contiguous()
         if reg_type == "kl":
             cost = cost - reg * (_log_mass(a)[..., :, None] + _log_mass(b)[..., None, :])
         pool = _Threads(threads if cost.device.type == "cpu" else None)
         args = (float(reg), rho1, rho2, max_iter, tol, translate, absorb_tau, omega, pool)
         try:
-            plan, info = _solve(a, b, cost, *args)
+            plan, info = solve(a, b, cost, *args)
             if dtype == torch.float32 and not _all_finite(plan):
                 # Rare float32 breakdowns (a row whose mass underflows again right after an
                 # absorption, seen once in a benchmark run): solve again in float64, which has
                 # the range to follow the potentials, and hand back float32.
-                plan, info = _solve(a.double(), b.double(), cost.double(), *args)
+                plan, info = solve(a.double(), b.double(), cost.double(), *args)
                 plan = plan.float()
                 info = dataclasses.replace(
                     info,
@@ -284,50 +297,95 @@ class _Threads:
             torch.set_num_threads(self.saved)
 
 
-def _solve(a, b, cost, reg, rho1, rho2, max_iter, tol, translate, tau, omega, pool):
-    row_ok, col_ok = a > 0, b > 0
-    padded = not bool(row_ok.all() and col_ok.all())
-    tiny = torch.finfo(a.dtype).tiny
-    # log a with -inf replaced by 0 on padding; padded rows are masked out of every sum.
-    log_a = torch.where(row_ok, a.clamp_min(tiny).log(), 0.0)
-    log_b = torch.where(col_ok, b.clamp_min(tiny).log(), 0.0)
-    fi1, fi2 = _exponent(rho1, reg), _exponent(rho2, reg)
-    # (fi - 1) / reg = -1 / (rho + reg): written this way it has no cancellation.
-    damp1 = 0.0 if math.isinf(rho1) else 1.0 / (rho1 + reg)
-    damp2 = 0.0 if math.isinf(rho2) else 1.0 / (rho2 + reg)
-    inv1, inv2 = _inv(rho1), _inv(rho2)
-    # Relative marginal errors are taken against max(target, floor): rows carrying less than 1e-6
-    # of an average row's mass are judged in absolute terms, since float32 cannot resolve them.
-    floor_a = (1e-6 * a.sum(1, keepdim=True) / row_ok.sum(1, keepdim=True).clamp_min(1)).clamp_min(
-        tiny
-    )
-    floor_b = (1e-6 * b.sum(1, keepdim=True) / col_ok.sum(1, keepdim=True).clamp_min(1)).clamp_min(
-        tiny
-    )
-    mass = a.sum(1)
-    big = torch.finfo(a.dtype).max
+def _build(cost, f, g, reg, masks, pool, out):
+    # K~_ij = exp((f_i + g_j - C_ij) / reg) in place, without n x m temporaries; 0 on padding.
+    fr, gr = f[:, :, None] / reg, g[:, None, :] / reg
+    pool.wide_mode()
+    try:
+        torch.sub(fr, cost, alpha=1.0 / reg, out=out)
+        out.add_(gr).exp_()
+        if masks is not None:
+            out.mul_(masks[0][:, :, None] & masks[1][:, None, :])
+    finally:
+        pool.narrow_mode()
+    return out
 
-    def build(f, g, out):
-        # K~_ij = exp((f_i + g_j - C_ij) / reg) in place, without n x m temporaries.
-        fr, gr = f[:, :, None] / reg, g[:, None, :] / reg
-        pool.wide_mode()
-        try:
-            torch.mul(cost, -1.0 / reg, out=out)
-            out.add_(fr).add_(gr).exp_()
-            if padded:
-                out.mul_(row_ok[:, :, None] & col_ok[:, None, :])
-        finally:
-            pool.narrow_mode()
-        return out
 
+def _c_transforms(cost, row_ok, col_ok, padded, pool):
     # Start from the c-transforms (the reg -> 0 limit of the log-domain sweep): every row and every
     # column of the first kernel then has an entry equal to 1, so nothing underflows in float32
     # even where exp(-C / reg) would be 0 everywhere (POT's empty plan).
     pool.wide_mode()
+    big = torch.finfo(cost.dtype).max
     f = torch.where(col_ok[:, None, :], cost, big).amin(2) if padded else cost.amin(2)
     f = torch.where(row_ok, f, 0.0)
     g = _col_cmin(cost, f, row_ok if padded else None)
     g = torch.where(col_ok, g, 0.0)
+    return f, g
+
+
+@dataclass
+class _Problem:
+    # What both solvers derive from the masses and parameters.
+    row_ok: torch.Tensor
+    col_ok: torch.Tensor
+    padded: bool
+    log_a: torch.Tensor
+    log_b: torch.Tensor
+    fi1: float
+    fi2: float
+    damp1: float
+    damp2: float
+    inv1: float
+    inv2: float
+    floor_a: torch.Tensor  # (S, 1)
+    floor_b: torch.Tensor
+
+    @classmethod
+    def of(cls, a, b, reg, rho1, rho2):
+        row_ok, col_ok = a > 0, b > 0
+        tiny = torch.finfo(a.dtype).tiny
+
+        def floor(x, ok):
+            # Relative marginal errors are taken against max(target, floor): rows carrying less
+            # than 1e-6 of an average row's mass are judged in absolute terms, since float32
+            # cannot resolve them.
+            return (1e-6 * x.sum(1, keepdim=True) / ok.sum(1, keepdim=True).clamp_min(1)).clamp_min(
+                tiny
+            )
+
+        return cls(
+            row_ok=row_ok,
+            col_ok=col_ok,
+            padded=not bool(row_ok.all() and col_ok.all()),
+            # log a with -inf replaced by 0 on padding; padded rows are masked out of every sum.
+            log_a=torch.where(row_ok, a.clamp_min(tiny).log(), 0.0),
+            log_b=torch.where(col_ok, b.clamp_min(tiny).log(), 0.0),
+            fi1=_exponent(rho1, reg),
+            fi2=_exponent(rho2, reg),
+            # (fi - 1) / reg = -1 / (rho + reg): written this way it has no cancellation.
+            damp1=0.0 if math.isinf(rho1) else 1.0 / (rho1 + reg),
+            damp2=0.0 if math.isinf(rho2) else 1.0 / (rho2 + reg),
+            inv1=_inv(rho1),
+            inv2=_inv(rho2),
+            floor_a=floor(a, row_ok),
+            floor_b=floor(b, col_ok),
+        )
+
+
+def _solve(a, b, cost, reg, rho1, rho2, max_iter, tol, translate, tau, omega, pool):
+    # The solver in torch operations (any device): two matrix-vector products per iteration.
+    p = _Problem.of(a, b, reg, rho1, rho2)
+    row_ok, col_ok, padded, log_a, log_b = p.row_ok, p.col_ok, p.padded, p.log_a, p.log_b
+    fi1, fi2, damp1, damp2, inv1, inv2 = p.fi1, p.fi2, p.damp1, p.damp2, p.inv1, p.inv2
+    floor_a, floor_b = p.floor_a, p.floor_b
+    tiny = torch.finfo(a.dtype).tiny
+    mass = a.sum(1)
+
+    def build(f, g, out):
+        return _build(cost, f, g, reg, (row_ok, col_ok) if padded else None, pool, out)
+
+    f, g = _c_transforms(cost, row_ok, col_ok, padded, pool)
     kernel = build(f, g, torch.empty_like(cost))
     lu = torch.zeros_like(a)  # log scalings on top of f / reg and g / reg
     lv = torch.zeros_like(b)
@@ -404,6 +462,86 @@ def _solve(a, b, cost, reg, rho1, rho2, max_iter, tol, translate, tau, omega, po
         omega=info_omega,
     )
     return plan, info
+
+
+def _solve_fused(a, b, cost, reg, rho1, rho2, max_iter, tol, translate, tau, omega, pool):
+    # The same iteration on the CPU with one pass over the matrix per iteration (ot_cpu.py). The
+    # relaxation factor of an iteration comes from the error measured in the previous one (the
+    # sweep updates u while it measures): the same fixed point, at most an iteration more.
+    from adaptlps.train import ot_cpu
+
+    p = _Problem.of(a, b, reg, rho1, rho2)
+    masks = (p.row_ok, p.col_ok) if p.padded else None
+    f, g = _c_transforms(cost, p.row_ok, p.col_ok, p.padded, pool)
+    kernel = _build(cost, f, g, reg, masks, pool, torch.empty_like(cost))
+    # numpy views of the same memory: the kernel is rebuilt in place by torch, read by numba.
+    K = kernel.numpy()
+    f, g = f.numpy().copy(), g.numpy().copy()
+    vec = {k: getattr(p, k).numpy() for k in ("row_ok", "col_ok", "log_a", "log_b")}
+    a_np, b_np = a.numpy(), b.numpy()
+    floor_a, floor_b = p.floor_a[:, 0].numpy(), p.floor_b[:, 0].numpy()
+    S, n, m = K.shape
+    lu, lv = np.zeros((S, n), K.dtype), np.zeros((S, m), K.dtype)
+    ktu, row_err = np.empty((S, m), K.dtype), np.empty(S, np.float64)
+    col_err, err = np.full(S, np.inf), np.full(S, np.inf)
+    chunks = ot_cpu.row_chunks(K, pool.wide)
+    absorptions, iterations = 1, 0
+
+    def absorb():
+        nonlocal absorptions
+        f[:] += reg * lu
+        g[:] += reg * lv
+        lu[:], lv[:] = 0.0, 0.0
+        _build(cost, torch.from_numpy(f), torch.from_numpy(g), reg, masks, pool, kernel)
+        absorptions += 1
+
+    def sweep(w, strict):
+        args = (K, lu, lv, f, vec["log_a"], a_np, vec["row_ok"], floor_a, reg, p.inv1, p.fi1)
+        return ot_cpu.parallel_sweep(chunks, (*args, p.damp1), w, strict, ktu, row_err)
+
+    def finish(w, strict):
+        return ot_cpu.finish(
+            ktu, lu, lv, f, g, vec["log_a"], vec["log_b"], b_np, vec["row_ok"], vec["col_ok"],
+            floor_b, reg, p.inv1, p.inv2, p.fi2, p.damp2, w, translate, strict, col_err,
+        )  # fmt: skip
+
+    relax = _Relaxation(omega)
+    w = relax.omega
+    for iterations in range(1, max_iter + 1):
+        saved = lu.copy()
+        if not sweep(w, True):
+            # A row's mass underflowed: absorb and sweep again (rare: entries <= 1).
+            lu[:] = saved
+            absorb()
+            saved = lu.copy()
+            sweep(w, False)
+        err = np.maximum(row_err, col_err)
+        worst = float(err.max())
+        if worst < tol:
+            lu[:] = saved  # the state the error was measured on
+            iterations -= 1
+            break
+        biggest = finish(w, True)
+        if biggest < 0:
+            absorb()  # a column's mass underflowed: absorb and recompute the sums
+            ot_cpu.column_sums(K, lu, vec["row_ok"], ktu)
+            biggest = finish(w, False)
+        if biggest > tau:
+            absorb()
+        w = relax.update(worst, tol)
+
+    ot_cpu.parallel_scale_plan(chunks, K, lu, lv)
+    f_t, g_t = torch.from_numpy(f + reg * lu), torch.from_numpy(g + reg * lv)
+    info = SinkhornInfo(
+        iterations=iterations,
+        error=torch.from_numpy(err).to(a.dtype),
+        converged=bool((err < tol).all()),
+        absorptions=absorptions,
+        log_u=f_t / reg,
+        log_v=g_t / reg,
+        omega=relax.omega,
+    )
+    return kernel, info
 
 
 def _col_cmin(cost, f, row_ok, chunk=512):
@@ -516,6 +654,68 @@ def fsot_cost(
     return cost
 
 
+@dataclass(frozen=True)
+class FeatureCost:
+    """The cost of :func:`fsot_cost` kept as its feature matrices, for a cheap loss gradient.
+
+    ``sum(P * C)`` through an explicit (n, m) cost makes autograd keep and walk back several
+    (n, m) temporaries per term. With the plan a constant, the same value and gradient have a
+    closed form in the features: for ``C_ij = ||x_i - y_j||^2 / c``,
+    ``sum(P * C) = (r . |x|^2 + s . |y|^2 - 2 <x, P y>) / c`` with ``r = P 1`` and ``s = P^T 1``,
+    whose gradient takes two (n, m) x (m, c) products. The solver still gets the matrix, built
+    without gradient (:meth:`matrix`).
+
+    Attributes:
+        terms: ((x, y), ...): the (n, c_k) source and (m, c_k) target rows of each term.
+    """
+
+    terms: tuple[tuple[torch.Tensor, torch.Tensor], ...]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(n, m) of the cost matrix."""
+        x, y = self.terms[0]
+        return (x.shape[0], y.shape[0])
+
+    def numel(self) -> int:
+        """The number of cost entries, n * m (as a tensor's ``numel``)."""
+        n, m = self.shape
+        return n * m
+
+    def matrix(self) -> torch.Tensor:
+        """The (n, m) cost, detached: what :func:`fsot_cost` returns, without its graph."""
+        with torch.no_grad():
+            return sum(squared_distances(x, y) / x.shape[1] for x, y in self.terms)
+
+    def transport(self, plan: torch.Tensor) -> torch.Tensor:
+        """sum(plan * cost) with gradient to the features (none to the plan)."""
+        plan = plan.detach()
+        total = torch.zeros((), dtype=plan.dtype, device=plan.device)
+        with torch.autocast(device_type=plan.device.type, enabled=False):
+            for x, y in self.terms:
+                x, y = x.to(plan.dtype), y.to(plan.dtype)
+                value = (
+                    plan.sum(1) @ (x * x).sum(1)
+                    + plan.sum(0) @ (y * y).sum(1)
+                    - 2.0 * (x * (plan @ y)).sum()
+                )
+                total = total + value / x.shape[1]
+        return total
+
+
+def fsot_feature_cost(
+    src_features: torch.Tensor,
+    tgt_features: torch.Tensor,
+    src_pre_logits: torch.Tensor | None = None,
+    tgt_pre_logits: torch.Tensor | None = None,
+) -> FeatureCost:
+    """:func:`fsot_cost` as a :class:`FeatureCost` (same arguments; same loss and gradient)."""
+    terms = [(src_features, tgt_features)]
+    if src_pre_logits is not None and tgt_pre_logits is not None:
+        terms.append((src_pre_logits, tgt_pre_logits))
+    return FeatureCost(tuple(terms))
+
+
 def stuff_thing_mask_plan(
     plan: torch.Tensor, src_thing: torch.Tensor, tgt_thing: torch.Tensor
 ) -> torch.Tensor:
@@ -555,7 +755,7 @@ class MSFSOTResult:
 
 
 def ms_fsot_loss(
-    costs: Sequence[torch.Tensor],
+    costs: Sequence[torch.Tensor | FeatureCost],
     reg: float,
     reg_m: float | Sequence[float],
     weights: Sequence[float] | None = None,
@@ -574,7 +774,8 @@ def ms_fsot_loss(
     reaches the features through the cost only (the plan is a constant).
 
     Args:
-        costs: one (n_s, m_s) cost per scale, with gradient (e.g. from :func:`fsot_cost`).
+        costs: one (n_s, m_s) cost per scale, with gradient (e.g. from :func:`fsot_cost`), or
+            a :class:`FeatureCost` (the same loss and gradient, faster).
         reg: entropic regularisation, relative to the mean cost.
         reg_m: marginal relaxation, relative to the mean cost as well.
         weights: one weight per scale (default 1).
@@ -593,19 +794,20 @@ def ms_fsot_loss(
     if len(weights) != S:
         raise ValueError(f"{S} costs but {len(weights)} weights")
     live = [s for s in range(S) if costs[s].numel() > 0]
-    device = costs[0].device if S else torch.device("cpu")
+    device = _device(costs[0]) if S else torch.device("cpu")
     per_scale = torch.zeros(S, device=device)
     mass = torch.zeros(S, device=device)
     if not live:
         return MSFSOTResult(torch.zeros((), device=device), per_scale, mass, None)
     n_max = max(costs[s].shape[0] for s in live)
     m_max = max(costs[s].shape[1] for s in live)
-    dtype = torch.float64 if costs[live[0]].dtype == torch.float64 else torch.float32
+    matrices = {s: _cost_matrix(costs[s]) for s in live}
+    dtype = torch.float64 if matrices[live[0]].dtype == torch.float64 else torch.float32
     padded = torch.zeros((len(live), n_max, m_max), dtype=dtype, device=device)
     a = torch.zeros((len(live), n_max), dtype=dtype, device=device)
     b = torch.zeros((len(live), m_max), dtype=dtype, device=device)
     for k, s in enumerate(live):
-        c = costs[s].detach().to(dtype)
+        c = matrices[s].to(dtype)
         n, m = c.shape
         padded[k, :n, :m] = c / c.mean().clamp_min(torch.finfo(dtype).tiny)
         a[k, :n] = 1.0 / n
@@ -628,8 +830,17 @@ def ms_fsot_loss(
         p = plan[k, :n, :m]
         if src_thing is not None and tgt_thing is not None:
             p = stuff_thing_mask_plan(p, src_thing[s], tgt_thing[s])
-        value = (p * costs[s].to(dtype)).sum()
+        cost = costs[s]
+        value = cost.transport(p) if isinstance(cost, FeatureCost) else (p * cost.to(dtype)).sum()
         total = total + weights[s] * value
         per_scale[s] = value.detach().float()
         mass[s] = p.sum().float()
     return MSFSOTResult(total.float(), per_scale, mass, info)
+
+
+def _device(cost: torch.Tensor | FeatureCost) -> torch.device:
+    return cost.terms[0][0].device if isinstance(cost, FeatureCost) else cost.device
+
+
+def _cost_matrix(cost: torch.Tensor | FeatureCost) -> torch.Tensor:
+    return cost.matrix() if isinstance(cost, FeatureCost) else cost.detach()

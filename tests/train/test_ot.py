@@ -9,6 +9,7 @@ import torch
 from adaptlps.shared.errors import AdaptLPSError
 from adaptlps.train.ot import (
     fsot_cost,
+    fsot_feature_cost,
     ms_fsot_loss,
     sinkhorn_unbalanced,
     squared_distances,
@@ -16,6 +17,10 @@ from adaptlps.train.ot import (
 )
 
 INF = float("inf")
+# Both solvers of the CPU: the fused one-pass sweep (the default there) and the torch one (the
+# GPU's, run here on the CPU).
+BACKENDS = ["fused", "torch"]
+backends = pytest.mark.parametrize("backend", BACKENDS)
 
 
 def random_problem(seed, n, m, d=6, spread=1.0):
@@ -55,7 +60,8 @@ CASES = [
 
 @pytest.mark.parametrize(("seed", "n", "m", "reg", "reg_m"), CASES)
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_plan_equals_pot(seed, n, m, reg, reg_m, dtype):
+@backends
+def test_plan_equals_pot(seed, n, m, reg, reg_m, dtype, backend):
     a, b, cost = random_problem(seed, n, m)
     if reg_m == INF:
         b = b / b.sum() * a.sum()  # balanced OT needs equal masses
@@ -68,6 +74,7 @@ def test_plan_equals_pot(seed, n, m, reg, reg_m, dtype):
         reg_m,
         max_iter=20000,
         return_info=True,
+        backend=backend,
     )
     assert info.converged
     assert plan.dtype == dtype
@@ -106,7 +113,8 @@ def test_kl_reference_destroys_mass_where_entropy_creates_it():
         sinkhorn_unbalanced(a, a, cost, 0.1, 1.0, reg_type="l2")
 
 
-def test_batched_and_padded_equal_single_problems():
+@backends
+def test_batched_and_padded_equal_single_problems(backend):
     problems = [random_problem(10 + k, n, m) for k, (n, m) in enumerate([(20, 30), (35, 12)])]
     n_max, m_max = 35, 30
     a = torch.zeros(2, n_max, dtype=torch.float64)
@@ -115,17 +123,18 @@ def test_batched_and_padded_equal_single_problems():
     for k, (pa, pb, pc) in enumerate(problems):
         n, m = pc.shape
         a[k, :n], b[k, :m], cost[k, :n, :m] = torch.tensor(pa), torch.tensor(pb), torch.tensor(pc)
-    plans = sinkhorn_unbalanced(a, b, cost, 0.05, 1.0)
+    plans = sinkhorn_unbalanced(a, b, cost, 0.05, 1.0, backend=backend)
     for k, (pa, pb, pc) in enumerate(problems):
         n, m = pc.shape
         single = sinkhorn_unbalanced(
-            torch.tensor(pa), torch.tensor(pb), torch.tensor(pc), 0.05, 1.0
+            torch.tensor(pa), torch.tensor(pb), torch.tensor(pc), 0.05, 1.0, backend=backend
         )
         assert torch.allclose(plans[k, :n, :m], single, rtol=1e-6, atol=1e-12)
         assert plans[k, n:].abs().sum() == 0 and plans[k, :, m:].abs().sum() == 0
 
 
-def test_float32_small_reg_where_pot_returns_an_empty_plan():
+@backends
+def test_float32_small_reg_where_pot_returns_an_empty_plan(backend):
     a, b, cost = random_problem(3, 40, 50, spread=2.0)
     reg = 0.004  # exp(-cost / reg) underflows in float32 for every entry
     with warnings.catch_warnings():
@@ -149,19 +158,22 @@ def test_float32_small_reg_where_pot_returns_an_empty_plan():
         1.0,
         max_iter=20000,
         return_info=True,
+        backend=backend,
     )
     assert info.converged
+    assert info.absorptions > 1  # the potentials travel far from their start
     assert rel(plan.numpy(), ref) < 1e-4
 
 
-def test_unconverged_warns_or_raises_and_plan_stays_valid():
+@backends
+def test_unconverged_warns_or_raises_and_plan_stays_valid(backend):
     a, b, cost = random_problem(4, 30, 30)
     args = (torch.tensor(a), torch.tensor(b), torch.tensor(cost), 0.01, 1.0)
     with pytest.warns(RuntimeWarning, match="did not converge"):
-        plan = sinkhorn_unbalanced(*args, max_iter=2)
+        plan = sinkhorn_unbalanced(*args, max_iter=2, backend=backend)
     assert torch.isfinite(plan).all() and (plan >= 0).all() and plan.sum() > 0
     with pytest.raises(AdaptLPSError, match="did not converge"):
-        sinkhorn_unbalanced(*args, max_iter=2, on_fail="raise")
+        sinkhorn_unbalanced(*args, max_iter=2, on_fail="raise", backend=backend)
 
 
 def test_bad_arguments():
@@ -176,6 +188,8 @@ def test_bad_arguments():
         sinkhorn_unbalanced(a, 0 * b, cost, 0.1, 1.0)
     with pytest.raises(AdaptLPSError, match="non-finite"):
         sinkhorn_unbalanced(a, b, cost.clone().fill_(math.nan), 0.1, 1.0)
+    with pytest.raises(ValueError, match="backend"):
+        sinkhorn_unbalanced(a, b, cost, 0.1, 1.0, backend="numpy")
 
 
 def test_no_gradient_through_the_solver():
@@ -185,7 +199,8 @@ def test_no_gradient_through_the_solver():
     assert not plan.requires_grad
 
 
-def test_fixed_omega_without_translation_reaches_the_same_plan():
+@backends
+def test_fixed_omega_without_translation_reaches_the_same_plan(backend):
     a, b, cost = random_problem(2, 40, 45)
     ref = pot_plan(a, b, cost, 0.05, 1.0)
     for kwargs in ({"omega": 1.0, "translate": False}, {"omega": 1.5}, {"translate": False}):
@@ -196,6 +211,7 @@ def test_fixed_omega_without_translation_reaches_the_same_plan():
             0.05,
             1.0,
             max_iter=20000,
+            backend=backend,
             **kwargs,
         )
         assert rel(plan.numpy(), ref) < 1e-6, kwargs
@@ -288,12 +304,14 @@ def test_cuda_float32_matches_cpu():
     assert rel(gpu.double().cpu().numpy(), cpu.numpy()) < 1e-4
 
 
-def test_a_float32_breakdown_is_solved_again_in_float64(monkeypatch):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_float32_breakdown_is_solved_again_in_float64(monkeypatch, backend):
     import adaptlps.train.ot as ot_module
 
     a, b, cost = random_problem(3, 40, 30)
     a, b, cost = (torch.tensor(x, dtype=torch.float32) for x in (a, b, cost))
-    real = ot_module._solve
+    name = {"fused": "_solve_fused", "torch": "_solve"}[backend]
+    real = getattr(ot_module, name)
     dtypes = []
 
     def flaky(a_, b_, cost_, *args):
@@ -304,11 +322,73 @@ def test_a_float32_breakdown_is_solved_again_in_float64(monkeypatch):
             plan[0, 0, 0] = math.nan
         return plan, info
 
-    monkeypatch.setattr(ot_module, "_solve", flaky)
-    plan, info = sinkhorn_unbalanced(a, b, cost, 0.1, 1.0, tol=1e-6, return_info=True)
+    monkeypatch.setattr(ot_module, name, flaky)
+    plan, info = sinkhorn_unbalanced(
+        a, b, cost, 0.1, 1.0, tol=1e-6, return_info=True, backend=backend
+    )
     assert dtypes == [torch.float32, torch.float64] and info.float64_retry
     assert plan.dtype == torch.float32 and bool(torch.isfinite(plan).all())
     ref = pot_plan(a.double().numpy(), b.double().numpy(), cost.double().numpy(), 0.1, 1.0)
     assert rel(plan.double().numpy(), ref) < 1e-4
-    monkeypatch.setattr(ot_module, "_solve", real)
-    assert not sinkhorn_unbalanced(a, b, cost, 0.1, 1.0, return_info=True)[1].float64_retry
+    monkeypatch.setattr(ot_module, name, real)
+    info = sinkhorn_unbalanced(a, b, cost, 0.1, 1.0, return_info=True, backend=backend)[1]
+    assert not info.float64_retry
+
+
+def test_fused_rows_split_between_threads_give_the_torch_plan():
+    # Large enough for the sweep to split its rows between two threads (ot_cpu.row_chunks).
+    from adaptlps.train import ot_cpu
+
+    g = torch.Generator().manual_seed(3)
+    x, y = torch.randn(2, 1100, 16, generator=g), torch.randn(2, 1000, 16, generator=g) + 0.3
+    cost = torch.cdist(x, y) ** 2
+    cost = cost / cost.mean()
+    a, b = torch.full((2, 1100), 1 / 1100), torch.full((2, 1000), 1 / 1000)
+    a[1, 1050:] = 0.0  # padding in one problem
+    assert len(ot_cpu.row_chunks(cost.numpy(), 2)) == 2
+    plans, infos = {}, {}
+    for backend in BACKENDS:
+        plans[backend], infos[backend] = sinkhorn_unbalanced(
+            a, b, cost, 0.05, 1.0, threads=2, backend=backend, return_info=True
+        )
+        assert infos[backend].converged
+    assert rel(plans["fused"].double().numpy(), plans["torch"].double().numpy()) < 1e-4
+    assert plans["fused"][1, 1050:].abs().sum() == 0
+    assert torch.allclose(infos["fused"].log_u, infos["torch"].log_u, atol=1e-3)
+
+
+def test_feature_cost_gives_the_loss_and_gradient_of_the_explicit_cost():
+    # Two scales, one with the stuff/thing mask: the closed form of sum(P * C) in the features
+    # must equal autograd through the explicit cost matrix, value and gradient.
+    g = torch.Generator().manual_seed(5)
+    shapes = [(40, 30, 8, 4), (25, 33, 16, 4)]
+    feats = [
+        [
+            torch.randn(k, c, generator=g, requires_grad=True)
+            for k, c in ((n, d), (m, d), (n, e), (m, e))
+        ]
+        for n, m, d, e in shapes
+    ]
+    things = [
+        (torch.rand(n, generator=g) < 0.3, torch.rand(m, generator=g) < 0.3)
+        for n, m, _, _ in shapes
+    ]
+    results, grads = [], []
+    for make in (fsot_cost, fsot_feature_cost):
+        costs = [make(*f) for f in feats]
+        r = ms_fsot_loss(
+            costs, 0.1, 1.0, weights=[1.0, 0.5], src_thing=[t[0] for t in things],
+            tgt_thing=[t[1] for t in things],
+        )  # fmt: skip
+        (grad,) = [torch.autograd.grad(r.loss, [x for f in feats for x in f])]
+        results.append(r)
+        grads.append(grad)
+    explicit, closed = results
+    assert torch.allclose(explicit.loss, closed.loss, rtol=1e-5)
+    assert torch.allclose(explicit.per_scale, closed.per_scale, rtol=1e-5)
+    assert torch.allclose(explicit.mass, closed.mass)
+    for ge, gc in zip(*grads, strict=True):
+        assert ge.abs().max() > 0
+        assert torch.allclose(ge, gc, rtol=1e-4, atol=1e-6)
+    assert fsot_feature_cost(*feats[0]).shape == (40, 30)
+    assert torch.allclose(fsot_feature_cost(*feats[0]).matrix(), fsot_cost(*feats[0]).detach())

@@ -1,0 +1,233 @@
+"""The CPU kernels of the unbalanced Sinkhorn solver: one pass over the matrix per iteration.
+
+An iteration of :func:`adaptlps.train.ot.sinkhorn_unbalanced` needs the row sums ``K v`` (to update
+``u``) and then the column sums ``K^T u`` with the *new* ``u``. Two matrix-vector products read the
+matrix twice; here one sweep does both. Row ``i`` is read once: its dot product with ``v`` gives
+``(K v)_i``, the row's new ``u_i`` follows at once, and the row, still in the L1 cache, is added
+``u_i`` times into the column sums. The iterates are those of the two-product scheme (a Gauss-Seidel
+sweep updates ``u`` from the old ``v`` and ``v`` from the new ``u`` either way), at half the memory
+traffic, and the O(n) steps between the products run inside the same compiled loop instead of as
+dozens of small torch operations.
+
+Once the matrix outgrows the last-level cache the sweep is bound by memory bandwidth, and the rows
+are split between threads (each with its own column sums, added at the end): the kernels release
+the GIL.
+
+Conventions: ``K`` is (S, n, m) and C-contiguous, float32 or float64; every vector is (S, n) or
+(S, m) of the same dtype; ``row_ok``/``col_ok`` are bool masks of the real (non-padding) entries.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import numba
+import numpy as np
+
+# reassoc lets LLVM vectorise the dot product (a sum in another order, as BLAS sums); contract
+# fuses multiply-adds. Neither touches the NaN/inf semantics the checks below rely on.
+_FAST = {"reassoc", "contract"}
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FAST)
+def sweep(
+    K, lu, lv, f, log_a, a, row_ok, floor_a, reg, inv1, fi1, damp1, w, strict, r0, r1, ktu, row_err
+):
+    """Rows r0..r1 of every problem: row errors, the relaxed u update, the column sums with it.
+
+    Writes lu (rows r0..r1), ktu (S, m) = sum over these rows of exp(lu_i) K_i (zeroed first) and
+    row_err (S,) = the largest relative row-marginal violation of the state before the update.
+    Where a real row's product underflowed it returns False: at once if ``strict`` (the caller
+    absorbs and sweeps again from its copy of lu), else after the sweep, the product taken as
+    the smallest normal number.
+    """
+    S, _, m = K.shape
+    tiny = np.finfo(K.dtype).tiny
+    underflow = False
+    for s in range(S):
+        ev = np.exp(lv[s])
+        acc = ktu[s]
+        acc[:] = 0.0
+        worst = 0.0
+        for i in range(r0, r1):
+            if not row_ok[s, i]:
+                continue
+            row = K[s, i]
+            kv = row.dtype.type(0.0)
+            for j in range(m):
+                kv += row[j] * ev[j]
+            # Marginal error of the current state: P 1 = a exp(-f / rho1) (see ot.py).
+            target = a[s, i] * math.exp(-(f[s, i] + reg * lu[s, i]) * inv1)
+            err = abs(math.exp(lu[s, i]) * kv - target) / max(target, floor_a[s])
+            if err > worst or err != err:
+                worst = err
+            if kv <= tiny:
+                if strict:
+                    return False
+                underflow = True
+                kv = tiny
+            new = fi1 * (log_a[s, i] - math.log(kv)) - damp1 * f[s, i]
+            lu[s, i] = w * new + (1.0 - w) * lu[s, i]
+            eu = row.dtype.type(math.exp(lu[s, i]))
+            for j in range(m):
+                acc[j] += eu * row[j]
+        row_err[s] = worst
+    return not underflow
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FAST)
+def column_sums(K, lu, row_ok, ktu):
+    """The column sums alone: ktu (S, m) = sum_i exp(lu_i) K_i over the real rows."""
+    S, n, _ = K.shape
+    for s in range(S):
+        acc = ktu[s]
+        acc[:] = 0.0
+        for i in range(n):
+            if row_ok[s, i]:
+                eu = K.dtype.type(math.exp(lu[s, i]))
+                row = K[s, i]
+                for j in range(row.shape[0]):
+                    acc[j] += eu * row[j]
+
+
+@numba.njit(cache=True, nogil=True)
+def finish(
+    ktu, lu, lv, f, g, log_a, log_b, b, row_ok, col_ok, floor_b, reg, inv1, inv2, fi2, damp2, w,
+    translate, strict, col_err,
+):  # fmt: skip
+    """The v update from the column sums, the translation step and the column errors.
+
+    Returns -1 where a real column's sum underflowed and ``strict`` (nothing written: the caller
+    absorbs and calls again; otherwise such a sum is taken as the smallest normal number), else
+    the largest |lu| or |lv| after the step (the absorption test).
+    """
+    S, m = lv.shape
+    n = lu.shape[1]
+    tiny = np.finfo(ktu.dtype).tiny
+    for s in range(S):
+        for j in range(m):
+            if col_ok[s, j] and ktu[s, j] <= tiny:
+                if strict:
+                    return -1.0
+                ktu[s, j] = tiny
+    biggest = 0.0
+    for s in range(S):
+        for j in range(m):
+            if col_ok[s, j]:
+                new = fi2 * (log_b[s, j] - math.log(ktu[s, j])) - damp2 * g[s, j]
+                lv[s, j] = w * new + (1.0 - w) * lv[s, j]
+            else:
+                lv[s, j] = 0.0
+        shift = 0.0
+        if translate and inv1 + inv2 > 0.0:
+            # Best shift t of (f + t, g - t): <a, e^{-(f+t)/rho1}> = <b, e^{-(g-t)/rho2}>.
+            la = _masked_lse(log_a[s], f[s], lu[s], row_ok[s], reg, inv1)
+            lb = _masked_lse(log_b[s], g[s], lv[s], col_ok[s], reg, inv2)
+            shift = (la - lb) / (inv1 + inv2)
+            if not math.isfinite(shift):
+                shift = 0.0
+            for i in range(n):
+                if row_ok[s, i]:
+                    lu[s, i] += shift / reg
+        worst = 0.0
+        for j in range(m):
+            if not col_ok[s, j]:
+                continue
+            marg = math.exp(lv[s, j]) * ktu[s, j]
+            # The plan does not move with the shift; the column target does, by exp(shift / rho2).
+            target = b[s, j] * math.exp(-(g[s, j] + reg * lv[s, j]) * inv2 + shift * inv2)
+            lv[s, j] -= shift / reg
+            err = abs(marg - target) / max(target, floor_b[s])
+            if err > worst or err != err:
+                worst = err
+            biggest = max(biggest, abs(lv[s, j]))
+        for i in range(n):
+            biggest = max(biggest, abs(lu[s, i]))
+        col_err[s] = worst
+    return biggest
+
+
+@numba.njit(cache=True, nogil=True)
+def _masked_lse(log_x, pot, lscale, ok, reg, inv):
+    # log sum_i exp(log_x_i - (pot_i + reg lscale_i) inv) over ok entries.
+    top = -np.inf
+    for i in range(log_x.shape[0]):
+        if ok[i]:
+            top = max(top, log_x[i] - (pot[i] + reg * lscale[i]) * inv)
+    if not math.isfinite(top):
+        return top
+    total = 0.0
+    for i in range(log_x.shape[0]):
+        if ok[i]:
+            total += math.exp(log_x[i] - (pot[i] + reg * lscale[i]) * inv - top)
+    return top + math.log(total)
+
+
+@numba.njit(cache=True, nogil=True)
+def scale_plan(K, lu, lv, r0, r1):
+    """In place, rows r0..r1: K_ij *= exp(lu_i) exp(lv_j), the plan."""
+    S, _, m = K.shape
+    for s in range(S):
+        ev = np.exp(lv[s])
+        for i in range(r0, r1):
+            eu = K.dtype.type(math.exp(lu[s, i]))
+            row = K[s, i]
+            for j in range(m):
+                row[j] *= eu * ev[j]
+
+
+# --- rows split between threads ------------------------------------------------------------------
+
+# Below this many matrix entries the matrix stays in the cache and one thread is faster than two
+# (a thread hand-off costs tens of microseconds; a sweep of 1024 x 1024 costs a few hundred).
+PARALLEL_ENTRIES = 1 << 21
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_PID = 0
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    global _POOL, _POOL_PID
+    if _POOL is None or _POOL_PID != os.getpid() or _POOL._max_workers < threads:
+        _POOL = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="sinkhorn")
+        _POOL_PID = os.getpid()
+    return _POOL
+
+
+def row_chunks(K: np.ndarray, threads: int) -> list[tuple[int, int]]:
+    """Row ranges, one per thread: a single one for small matrices."""
+    n = K.shape[1]
+    if threads <= 1 or K.size < PARALLEL_ENTRIES or n < 2 * threads:
+        return [(0, n)]
+    edges = np.linspace(0, n, threads + 1).astype(int)
+    return [(int(lo), int(hi)) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+
+
+def parallel_sweep(chunks, args, w, strict, ktu, row_err) -> bool:
+    """:func:`sweep` over the row chunks, concurrently; sums their column sums into ktu.
+
+    ``args`` are sweep's K, lu, lv, f, log_a, a, row_ok, floor_a, reg, inv1, fi1, damp1.
+    """
+    if len(chunks) == 1:
+        return sweep(*args, w, strict, *chunks[0], ktu, row_err)
+    parts = [(np.empty_like(ktu), np.empty_like(row_err)) for _ in chunks]
+    jobs = [
+        _pool(len(chunks)).submit(sweep, *args, w, strict, r0, r1, acc, err)
+        for (r0, r1), (acc, err) in zip(chunks, parts, strict=True)
+    ]
+    ok = all([job.result() for job in jobs])
+    np.sum([acc for acc, _ in parts], axis=0, out=ktu)
+    np.max([err for _, err in parts], axis=0, out=row_err)
+    return ok
+
+
+def parallel_scale_plan(chunks, K, lu, lv) -> None:
+    """:func:`scale_plan` over the row chunks, concurrently."""
+    if len(chunks) == 1:
+        scale_plan(K, lu, lv, *chunks[0])
+        return
+    jobs = [_pool(len(chunks)).submit(scale_plan, K, lu, lv, r0, r1) for r0, r1 in chunks]
+    for job in jobs:
+        job.result()
