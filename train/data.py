@@ -447,6 +447,8 @@ class ShardSet:
         offsets: ``metric`` (3D offsets in metres) or ``pixel`` targets (``instance_targets``).
         targets: compute the centre and offset targets (training); evaluation and calibration
             sets leave them out.
+        labels: read the labels; False (the target scans an adapting run trains on): a scan is
+            its image, points and mask only, and its labels are never read.
     """
 
     def __init__(
@@ -461,10 +463,12 @@ class ShardSet:
         with_points: bool = False,
         offsets: str = "metric",
         targets: bool = True,
+        labels: bool = True,
     ):
         self.stores = tuple(stores)
         self.metric = offsets == "metric"
-        self.targets = targets
+        self.labels = labels
+        self.targets = targets and labels
         self.stats = stats
         self.things = space.thing_mask()
         self.crop_width = crop_width
@@ -490,19 +494,24 @@ class ShardSet:
 
         Returns:
             A dict of numpy arrays: image (5, H, W) float32 (normalised), xyz (3, H, W) float32
-            (the points in metres, 0 outside the mask), mask (H, W) bool, semantic and instance
-            (H, W) int64, index; with ``targets`` center (1, H, W) and offset (3 or 2, H, W);
-            with points also
-            point_row, point_col (N,) int64 and point_semantic, point_instance (N,) int64.
+            (the points in metres, 0 outside the mask), mask (H, W) bool, index; with ``labels``
+            semantic and instance (H, W) int64; with ``targets`` center (1, H, W) and offset (3
+            or 2, H, W); with points also point_row, point_col (N,) int64 and point_semantic,
+            point_instance (N,) int64.
         """
         group, i = self._locate(index)
         where = self.stores[int(np.searchsorted(self.offsets, index, side="right") - 1)].path
         image = _read(group, "range_image", i, where, np.float32)
         mask = _read(group, "mask", i, where, bool)
-        semantic = _read(group, "semantic", i, where, np.int64)
-        instance = _read(group, "instance", i, where, np.int64)
-        if semantic.size and semantic.max() >= len(self.things):
-            raise DataError(where, f"scan {i}: class id {semantic.max()} outside the label space")
+        if self.labels:
+            semantic = _read(group, "semantic", i, where, np.int64)
+            instance = _read(group, "instance", i, where, np.int64)
+            if semantic.size and semantic.max() >= len(self.things):
+                raise DataError(
+                    where, f"scan {i}: class id {semantic.max()} outside the label space"
+                )
+        else:
+            semantic = instance = np.zeros(mask.shape, np.int64)  # never returned
         W = mask.shape[1]
         if rng is not None:
             if self.flip and rng.random() < 0.5:
@@ -519,14 +528,9 @@ class ShardSet:
         image = np.where(mask[None], image, 0).astype(np.float32)
         semantic = np.where(mask, semantic, 0)
         instance = np.where(mask, instance, 0)
-        out = {
-            "image": image,
-            "xyz": xyz,
-            "mask": mask,
-            "semantic": semantic,
-            "instance": instance,
-            "index": index,
-        }
+        out = {"image": image, "xyz": xyz, "mask": mask, "index": index}
+        if self.labels:
+            out["semantic"], out["instance"] = semantic, instance
         if self.targets:
             out["center"], out["offset"] = instance_targets(
                 semantic,
@@ -537,7 +541,7 @@ class ShardSet:
                 xyz if self.metric else None,
                 self.sigma_scale,
             )
-        if self.with_points and rng is None:
+        if self.with_points and self.labels and rng is None:
             lo, hi = (int(v) for v in _read(group, "point_offset", slice(i, i + 2), where))
             for name in ("point_row", "point_col", "point_semantic", "point_instance"):
                 out[name] = _read(group, name, slice(lo, hi), where, np.int64)
@@ -562,6 +566,17 @@ def training_set(
         sigma_scale=cfg.center_sigma_scale,
         offsets=cfg.offsets,
     )
+
+
+def target_training_set(
+    infos: Sequence[ShardInfo], stats: DataStats, space: LabelSpace, cfg: TrainConfig
+) -> ShardSet:
+    """The target scans an adapting run trains on, read without their labels.
+
+    Crops and flips as ``training_set``'s; a scan is its image, points and mask (all that the
+    adaptation losses see), and its labels are never read.
+    """
+    return ShardSet(infos, stats, space, crop_width=cfg.crop_width, flip=cfg.flip, labels=False)
 
 
 def _read(group: zarr.Group, name: str, index, where: Path, dtype=None) -> np.ndarray:

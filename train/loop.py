@@ -40,6 +40,7 @@ from adaptlps.train.data import (
     compute_stats,
     eval_loader,
     select_stores,
+    target_training_set,
     train_loader,
     training_set,
 )
@@ -380,7 +381,9 @@ def _run_data(cfg: TrainConfig, shards_dir, world: int, stats_dict: dict | None)
         stores=stores,
         stats=stats,
         train_set=train_set,
-        target_set=training_set(stores.target_train, stats, space, cfg) if cfg.adapts else None,
+        target_set=(
+            target_training_set(stores.target_train, stats, space, cfg) if cfg.adapts else None
+        ),
         val_sets=val_sets,
         val_loaders={
             k: eval_loader(v, cfg.eval_batch_size, cfg.workers, persistent=True)

@@ -14,6 +14,7 @@ from adaptlps.train.data import (
     from_local,
     instance_targets,
     select_stores,
+    target_training_set,
 )
 
 CAR = CHALLENGE16.index("car")
@@ -198,6 +199,29 @@ def test_paired_items_and_collate(shards_dir):
     assert (again["target"]["image"] == batch["target"]["image"]).all()  # keys fix the augmentation
     # the target's intensity channel is shifted against the source (different calibration)
     assert batch["target"]["image"][:, 4].mean() < batch["source"]["image"][:, 4].mean()
+
+
+def test_an_adapting_run_never_reads_the_target_labels(shards_dir, monkeypatch):
+    import adaptlps.train.data as data_module
+
+    cfg = TrainConfig(method="adaptlps", crop_width=64)
+    stores = select_stores(cfg, shards_dir)
+    stats = compute_stats(stores.train, stores.space)
+    target = target_training_set(stores.target_train, stats, stores.space, cfg)
+    labelled = ShardSet(stores.target_train, stats, stores.space, crop_width=64)
+    read, real = [], data_module._read
+    monkeypatch.setattr(
+        data_module,
+        "_read",
+        lambda group, name, *a, **k: read.append(name) or real(group, name, *a, **k),
+    )
+    batch = collate([PairedDataset(labelled, target)[(0, 1, 5, 0)]])["target"]
+    assert set(batch) == {"image", "xyz", "mask", "index"}
+    assert read.count("semantic") == 1 and read.count("instance") == 1  # the source side's only
+    # the same crop and flip as a labelled read of the scan
+    rng = np.random.default_rng(5)
+    same = labelled.load(1, np.random.default_rng(5))
+    assert (target.load(1, rng)["image"] == same["image"]).all()
 
 
 def test_per_point_arrays_for_evaluation(shards_dir):
