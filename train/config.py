@@ -123,6 +123,10 @@ class TrainConfig:
     # statistics of every layer (calibration.DomainStatistics) that target batches move in
     # training and that evaluation on the target uses: one regime in both.
     target_bn: str = "batch"
+    # The target batch's backward pass: true, the adaptation losses reach the network through
+    # both domains' features (as the paper's); false, the target forward runs without gradient
+    # (a cheaper step: no target backward) and they move it through the source features only.
+    target_backward: bool = True
     gca_weight: float = 1.0
     gca_samples: int = 2048  # feature samples per domain for the correlation matrices
     gca_floor: float = 1e-4  # eigenvalue floor of the log-Euclidean distance
@@ -245,6 +249,11 @@ class TrainConfig:
             raise ConfigError(f"lr must be positive, got {self.lr}")
         if list(self.lr_milestones) != sorted(self.lr_milestones):
             raise ConfigError("lr_milestones must be increasing fractions of the run")
+        if not self.target_backward and self.imn and self.imn_weight == 0 and self.adapts:
+            raise ConfigError(
+                "imn_weight = 0 trains IMN through the network's losses only, which needs the "
+                "target backward pass: set target_backward = true or imn_weight > 0"
+            )
         split, metric = self.selection
         if split == "target_val" and self.method != "oracle" and not self.select_on_target_labels:
             raise ConfigError(

@@ -317,8 +317,10 @@ def _step_loss(model, adapter, batch: dict, cfg: TrainConfig, class_weights, thi
         center_kind=cfg.center_loss,
     )
     if adapter is not None:
+        image = adapter.prepare_target(target["image"])
         with target_batch_norm(model, target_stats(adapter), cfg.target_bn):
-            target_out = model(adapter.prepare_target(target["image"]))
+            with torch.set_grad_enabled(cfg.target_backward and torch.is_grad_enabled()):
+                target_out = model(image)
         adapt_loss, adapt_logs = adapter.loss(
             source_out, target_out, source, target, progress=progress
         )

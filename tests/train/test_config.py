@@ -70,3 +70,10 @@ def test_unreadable_and_invalid_files(tmp_path):
     bad.write_text('model = "huge"')
     with pytest.raises(ConfigError, match="unknown model preset"):
         TrainConfig.load(bad)
+
+
+def test_imn_trained_end_to_end_needs_the_target_backward():
+    with pytest.raises(ConfigError, match="target backward"):
+        TrainConfig(method="adaptlps", imn_weight=0.0, target_backward=False)
+    TrainConfig(method="adaptlps", imn_weight=1.0, target_backward=False)
+    TrainConfig(method="gca", imn=False, imn_weight=0.0, target_backward=False)

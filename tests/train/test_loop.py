@@ -288,6 +288,29 @@ def test_adapter_and_calibration_in_the_loop(shards_dir, tmp_path, monkeypatch):
     assert {"ot", "imn", "ot_mass", "learned"} <= set(result.learning["adaptation"])
 
 
+@pytest.mark.parametrize("backward", [True, False])
+def test_target_backward_switch(shards_dir, tmp_path, monkeypatch, backward):
+    # Without the target backward pass the target features carry no graph, yet the adaptation
+    # loss still trains the network (through the source features) and IMN (its own loss).
+    from adaptlps.train import adapt
+
+    seen = []
+    loss = adapt.Adapter.loss
+
+    def observed_loss(self, src_out, tgt_out, src_batch, tgt_batch, progress):
+        seen.append((tgt_out["features"][4].requires_grad, src_out["features"][4].requires_grad))
+        return loss(self, src_out, tgt_out, src_batch, tgt_batch, progress=progress)
+
+    monkeypatch.setattr(adapt.Adapter, "loss", observed_loss)
+    cfg = _cfg(tmp_path / "run", method="adaptlps", epochs=1, target_backward=backward)
+    result = train(cfg, shards_dir)
+    assert seen == [(backward, True)] * 2
+    assert result.history[-1]["train"]["ot"] > 0
+    state = load_checkpoint(tmp_path / "run" / "last.pt")
+    initial = torch.load(tmp_path / "run" / "initial.pt", weights_only=True)
+    assert not _same(initial, state["model"])
+
+
 def test_init_from_starts_a_fresh_run_from_a_trained_model(full_run, shards_dir, tmp_path):
     cfg, _ = full_run
     source = load_checkpoint(f"{cfg.out_dir}/last.pt")
