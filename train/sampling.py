@@ -8,7 +8,9 @@ Every sample carries its thing/stuff flag, so the plan can forbid stuff-thing ma
 
 Everything is vectorised torch over the whole batch: labels are grouped with one ``torch.unique``
 over 64-bit keys ``(cell or image) << 40 | class << 32 | instance`` and pairs are sampled with one
-sort, no Python loop over pixels or pairs.
+sort, no Python loop over pixels or pairs. On the CPU the majority vote of ``downsample_labels``
+is a compiled loop over the cells instead (``_vote``: each cell sorts its own few keys, where the
+torch path sorts every pixel's key of the batch at once; the same labels, 20-40x faster).
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import NamedTuple
 
+import numba
+import numpy as np
 import torch
 
 __all__ = [
@@ -121,6 +125,70 @@ def downsample_labels(
     """
     unbatched = semantic.dim() == 2
     semantic, instance, valid = _batched(semantic), _batched(instance), _batched(valid)
+    if semantic.device.type == "cpu":
+        result = _vote_cpu(semantic, instance, valid, size, things)
+    else:
+        result = _vote_torch(semantic, instance, valid, size, things)
+    return tuple(r[0] for r in result) if unbatched else result
+
+
+def _vote_cpu(semantic, instance, valid, size, things):
+    B, H, W = semantic.shape
+    h, w = size
+    lut = np.ones(_MAX_CLASSES, bool)  # without ``things`` every class keeps its instances
+    if things is not None:
+        lut = _thing_lut(things, "cpu").numpy()
+    out_sem = np.zeros((B, h, w), np.int64)
+    out_inst = np.zeros((B, h, w), np.int64)
+    out_valid = np.zeros((B, h, w), bool)
+    _vote(
+        semantic.long().contiguous().numpy(),
+        instance.long().contiguous().numpy(),
+        valid.bool().contiguous().numpy(),
+        lut,
+        out_sem,
+        out_inst,
+        out_valid,
+    )
+    return torch.from_numpy(out_sem), torch.from_numpy(out_inst), torch.from_numpy(out_valid)
+
+
+@numba.njit(cache=True, nogil=True)
+def _vote(semantic, instance, valid, lut, out_sem, out_inst, out_valid):
+    # Pixel row r falls into cell row r * h // H, i.e. cell row i holds rows
+    # ceil(i H / h) .. ceil((i + 1) H / h) - 1 (and the same for columns).
+    B, H, W = semantic.shape
+    h, w = out_sem.shape[1], out_sem.shape[2]
+    keys = np.empty((H // h + 2) * (W // w + 2), np.int64)
+    for b in range(B):
+        for i in range(h):
+            r0, r1 = (i * H + h - 1) // h, ((i + 1) * H + h - 1) // h
+            for j in range(w):
+                c0, c1 = (j * W + w - 1) // w, ((j + 1) * W + w - 1) // w
+                n = 0
+                for r in range(r0, r1):
+                    for c in range(c0, c1):
+                        if valid[b, r, c]:
+                            out_valid[b, i, j] = True
+                            cls = semantic[b, r, c]
+                            if cls > 0:
+                                inst = instance[b, r, c] if lut[cls] else 0
+                                keys[n] = (cls << _CLASS_SHIFT) | (inst & (_MAX_INSTANCE - 1))
+                                n += 1
+                if n == 0:
+                    continue
+                run = np.sort(keys[:n])
+                # The most frequent key; ties go to the smallest (the first run of that length).
+                best, best_count, count = run[0], 1, 1
+                for k in range(1, n):
+                    count = count + 1 if run[k] == run[k - 1] else 1
+                    if count > best_count:
+                        best, best_count = run[k], count
+                out_sem[b, i, j] = best >> _CLASS_SHIFT
+                out_inst[b, i, j] = best & (_MAX_INSTANCE - 1)
+
+
+def _vote_torch(semantic, instance, valid, size, things):
     B, H, W = semantic.shape
     h, w = size
     device = semantic.device
@@ -152,8 +220,7 @@ def downsample_labels(
         out_sem = torch.where(has, label >> _CLASS_SHIFT, 0)
         out_inst = torch.where(has, label & (_MAX_INSTANCE - 1), 0)
     shape = (B, h, w)
-    result = out_sem.reshape(shape), out_inst.reshape(shape), cell_valid.reshape(shape)
-    return tuple(r[0] for r in result) if unbatched else result
+    return out_sem.reshape(shape), out_inst.reshape(shape), cell_valid.reshape(shape)
 
 
 def ias_sample(

@@ -163,3 +163,20 @@ def test_downsample_labels_uneven_and_batched():
     s, i, v = downsample_labels(sem, inst, valid, (2, 4), THINGS)
     assert s.shape == (3, 2, 4)
     assert (s == MANMADE).all() and (i == 0).all() and v.all()
+
+
+def test_the_cpu_vote_gives_the_torch_vote():
+    # The compiled per-cell vote of the CPU against the vectorised torch one (the GPU's), on
+    # random labels with many ties, uneven cell sizes, invalid and ignored pixels.
+    from adaptlps.train.sampling import _vote_cpu, _vote_torch
+
+    g = torch.Generator().manual_seed(0)
+    for shape, size in [((2, 32, 96), (8, 24)), ((3, 7, 45), (3, 11)), ((1, 32, 64), (32, 64))]:
+        sem = torch.randint(0, 6, shape, generator=g)
+        inst = torch.randint(0, 3, shape, generator=g) * 1000
+        valid = torch.rand(shape, generator=g) > 0.2
+        for things in (THINGS, None):
+            cpu = _vote_cpu(sem, inst, valid, size, things)
+            ref = _vote_torch(sem, inst, valid, size, things)
+            for a, b in zip(cpu, ref, strict=True):
+                assert a.dtype == b.dtype and torch.equal(a, b)
