@@ -13,7 +13,8 @@ The runs (paper section IV; ``P`` a pair ``S -> T``, ``k`` a seed):
 * ``S/raw-source``: trained on S's own scans at S's resolution (Table I, rows S -> *).
 * the ablation on the main pair (Table IV), every seed: M1 = source-only on stores without pose
   correction, M2 = source-only, M3 = + IMN, M4 = M3 evaluated with PDC-Lite, M5 = + MS-FSOT with
-  random sampling, M6 = + IAS (= AdaptLPS).
+  random sampling, M6 = + IAS (= AdaptLPS); and M6 with the paper's IMN, trained end to end only
+  (``imn_weight = 0``; ours also regresses the monotone intensity map).
 * the semantic-only variant (Table III) on ``semantic_pair`` (13-class datasets), one seed:
   source-only, GCA, UDABP and AdaptLPS with class-based sampling.
 
@@ -321,6 +322,18 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
                         Eval("target-pdc-lite", pair.target, calibration="pdc-lite"),
                     ),
                     tags=("table4", "M3", seed),
+                )
+            )
+            # M6 with the paper's IMN, trained end to end only (no regression of its own). Its
+            # M3 would equal M2: without an adaptation loss nothing reaches IMN.
+            runs.append(
+                Run(
+                    f"{pair.name}/ablation-M6-imn-e2e/s{seed}",
+                    "adaptlps",
+                    settings(pair, seed, cfg.adapt_steps, **cfg.adapt, imn_weight=0.0),
+                    init_from=so,
+                    evals=(Eval("target", pair.target, calibration="auto"),),
+                    tags=("table4", "M6-e2e", seed),
                 )
             )
             runs.append(

@@ -437,7 +437,11 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
             "multi-scale unbalanced OT (random sampling), IAS instance-aware sampling. M1 trains "
             "on "
             "virtual scans rendered without pose correction (and is tested on uncorrected target "
-            "stores).",
+            "stores). IMN in M3-M6 is ours: trained end to end and also regressing the monotone "
+            "map of the target intensities onto the source's (its affine part fitted like "
+            "batch-norm statistics). The last row is M6 with the paper's IMN, trained end to end "
+            "only (`imn_weight = 0`); its M3 would be M2 itself, since without an adaptation "
+            "loss no gradient reaches IMN.",
             "",
             tables.table4(plan, lookup),
         ]
@@ -529,8 +533,8 @@ DIFFERENCES = [
     "- **Seeds.** {seeds}: differences within a standard deviation (or, with one seed, "
     "of a few points) are not evidence either way.",
     "- **IMN.** Besides the end-to-end gradient, IMN regresses the monotone 1-D transport map of "
-    "the "
-    "target intensities onto the source's (its affine part fitted like batch-norm statistics); "
-    "the paper's IMN is trained end to end only, which at this scale does not move it far enough "
-    "(nuScenes-style intensities sit about 3 standard deviations below KITTI-style ones).",
+    "the target intensities onto the source's (its affine part fitted like batch-norm "
+    "statistics), since nuScenes-style intensities sit about 3 standard deviations below "
+    "KITTI-style ones; the paper's IMN is trained end to end only, and Table IV's last row "
+    "measures it.",
 ]
