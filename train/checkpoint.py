@@ -107,7 +107,10 @@ def check_same_run(state: dict, cfg: TrainConfig, path: str | Path) -> None:
     Raises:
         ConfigError: naming every key that differs, with both values.
     """
-    saved, now = _flatten(state["config"]), _flatten(cfg.to_dict())
+    # A key the checkpoint predates ran at its default: the code before it behaved that way.
+    defaults = _flatten(TrainConfig(model=cfg.model).to_dict())
+    saved = {**defaults, **_flatten(state["config"])}
+    now = _flatten(cfg.to_dict())
     differ = sorted(
         k for k in set(saved) | set(now) if saved.get(k) != now.get(k) and k not in RESUME_FREE
     )
