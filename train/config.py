@@ -175,6 +175,10 @@ class TrainConfig:
     steps: int = 0  # 0 = epochs x steps_per_epoch
     steps_per_epoch: int = 0  # 0 = one pass over the training store
     eval_every: int = 1  # epochs
+    # Steps per point of the training curve that every epoch's record keeps (``train_curve``: the
+    # mean of each logged term over those steps), so that a one-epoch fine-tuning run still shows
+    # whether its losses fell; 0 = a tenth of an epoch.
+    curve_every: int = 0
     patience: int = 5  # evaluations without improvement before stopping; 0 = never stop
     select_metric: str = "auto"  # "split/metric"; auto = source_val/PQ (oracle: target_val/PQ)
     select_on_target_labels: bool = False  # allow target_val selection (leaks target labels)
@@ -236,7 +240,14 @@ class TrainConfig:
         for name in ("batch_size", "crop_width", "epochs", "eval_every", "ias_samples", "top_k"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("steps", "steps_per_epoch", "patience", "warmup_steps", "workers"):
+        for name in (
+            "steps",
+            "steps_per_epoch",
+            "patience",
+            "warmup_steps",
+            "workers",
+            "curve_every",
+        ):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.nms_kernel < 1 or self.nms_kernel % 2 == 0:

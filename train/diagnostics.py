@@ -1,17 +1,18 @@
 """Did a run learn? Weight movement, loss curves and the adaptation signals, from a run's record.
 
 A learned component counts only when its run shows it learned. ``learning_report`` reads what
-``train`` already keeps (the per-epoch means of every logged loss in ``history``, and the
+``train`` already keeps (the training curve of every logged loss in ``history``, and the
 weights at the start and the end) and says, per part:
 
 - ``weights``: the relative change ``||w1 - w0|| / ||w0||`` of the network and its largest
   single change (an optimiser whose steps are capped at lr x steps shows here);
-- ``losses``: each logged term's first and last epoch mean and its relative change; a term is
-  *flat* when it moved by less than ``flat_tolerance`` of its first value;
+- ``losses``: each logged term's start and end on the training curve (the means of the first
+  and the last fifth of its points: tenths of an epoch, or epochs in older records) and its
+  relative change; a term is *flat* when it moved by less than ``flat_tolerance`` of its start;
 - ``adaptation``: the adaptation terms of the method (OT, IMN, GCA) with their own verdict (a
   term counts when it fell by ``flat_tolerance`` or more; flat or rising is not learned), the OT
   plan's mass, and UDABP's domain-classifier accuracy (``above chance`` when its best epoch mean
-  exceeds 0.5 by ``chance_margin``).
+  exceeds 0.5 by ``chance_margin``; its start and end on the curve show it driven back).
 
 Nothing here reads labels of any split; it only summarises the training record.
 """
@@ -64,25 +65,44 @@ def weight_change(before: Mapping[str, torch.Tensor], after: Mapping[str, torch.
 
 
 def loss_curves(history: Sequence[Mapping], flat_tolerance: float = 0.05) -> dict:
-    """First and last epoch mean of every logged training term, and whether it moved."""
-    epochs = [h.get("train", {}) for h in history if h.get("train")]
-    if not epochs:
+    """Where every logged training term started and ended, and whether it moved.
+
+    The points are the runs' training curves (``train_curve``: means over a tenth of an epoch),
+    or the epoch means where a record has none. ``first`` and ``last`` are the means of the first
+    and the last fifth of the points (at least one each), so that one noisy window decides
+    nothing.
+    """
+    points = _points(history)
+    if not points:
         return {}
-    names = [k for k in epochs[0] if k not in NOT_LOSSES and not k.startswith("ot_n")]
+    names = [
+        k for k in points[0] if k not in NOT_LOSSES and k != "step" and not k.startswith("ot_n")
+    ]
     out = {}
     for name in names:
-        values = [float(e[name]) for e in epochs if name in e and e[name] is not None]
+        values = [float(p[name]) for p in points if p.get(name) is not None]
         if not values:
             continue
-        first, last = values[0], values[-1]
+        first, last = _ends(values)
         change = (last - first) / abs(first) if first else 0.0
         out[name] = {
             "first": first,
             "last": last,
             "change": change,
             "flat": abs(change) < flat_tolerance or len(values) < 2,
+            "points": len(values),
         }
     return out
+
+
+def _points(history: Sequence[Mapping]) -> list[Mapping]:
+    curve = [p for h in history for p in h.get("train_curve") or ()]
+    return curve or [h["train"] for h in history if h.get("train")]
+
+
+def _ends(values: Sequence[float]) -> tuple[float, float]:
+    k = max(1, len(values) // 5)
+    return sum(values[:k]) / k, sum(values[-k:]) / k
 
 
 def learning_report(
@@ -99,16 +119,20 @@ def learning_report(
     terms = ADAPTATION_TERMS.get(method, ())
     adaptation = {t: curves[t] for t in terms if t in curves}
     epochs = [h.get("train", {}) for h in history if h.get("train")]
-    if any("ot_mass" in e for e in epochs):
-        masses = [float(e["ot_mass"]) for e in epochs if "ot_mass" in e]
-        adaptation["ot_mass"] = {"first": masses[0], "last": masses[-1]}
+    points = _points(history)
+    if any("ot_mass" in p for p in points):
+        first, last = _ends([float(p["ot_mass"]) for p in points if "ot_mass" in p])
+        adaptation["ot_mass"] = {"first": first, "last": last}
     if any("domain_acc" in e for e in epochs):
-        acc = [float(e["domain_acc"]) for e in epochs if "domain_acc" in e]
+        # Above chance on an epoch mean (a window's mean is too noisy to take the best of);
+        # where it started and ended on the curve.
+        best = max(float(e["domain_acc"]) for e in epochs if "domain_acc" in e)
+        first, last = _ends([float(p["domain_acc"]) for p in points if "domain_acc" in p])
         adaptation["domain_acc"] = {
-            "first": acc[0],
-            "best": max(acc),
-            "last": acc[-1],
-            "above_chance": max(acc) > 0.5 + chance_margin,
+            "first": first,
+            "best": best,
+            "last": last,
+            "above_chance": best > 0.5 + chance_margin,
         }
     if method in ADAPTATION_TERMS:
         # A term counts as learned when it fell by at least the tolerance: flat or rising is not.

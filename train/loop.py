@@ -207,7 +207,8 @@ def train(
     bar = tqdm(
         total=total_steps, initial=start_step, disable=not (cfg.progress and rank == 0), unit="step"
     )
-    running: dict[str, float] = {}
+    running: dict[str, float] = {}  # sums of the logged terms over the epoch
+    curve = _Curve(cfg.curve_every or max(1, steps_per_epoch // 10))
     t_epoch, step_seconds = time.perf_counter(), 0.0
     stopped_early = early.stopped  # a resumed run that had already stopped stays stopped
 
@@ -239,6 +240,7 @@ def train(
                         "time_s": round(time.perf_counter() - t_epoch, 3),
                         "train_s": round(step_seconds, 3),  # the steps alone, no evaluation
                         "train": _means(running),
+                        "train_curve": curve.points(),
                         **results,
                         "select": {"metric": f"{split}/{metric}", "value": value, **early.state()},
                     }
@@ -251,6 +253,7 @@ def train(
                 checkpoint(last_path)
             stopped_early = dist.broadcast_flag(early.stopped, world, device)
             running, t_epoch, step_seconds = {}, time.perf_counter(), 0.0
+            curve.reset()
             model.train()
             if stopped_early:
                 break
@@ -278,11 +281,13 @@ def train(
             torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
+        logs = {k: float(v) for k, v in logs.items()}
         for k, v in logs.items():
-            running[k] = running.get(k, 0.0) + float(v)
+            running[k] = running.get(k, 0.0) + v
         running["_n"] = running.get("_n", 0) + 1
         step_seconds += time.perf_counter() - t_step
         step += 1
+        curve.add(step, logs)
         bar.update(1)
 
     # 5. The result, and what the run learned.
@@ -436,6 +441,34 @@ def _means(running: dict[str, float]) -> dict[str, float]:
     return {k: v / n for k, v in running.items() if k != "_n"}
 
 
+class _Curve:
+    """The training curve of an epoch: each logged term's mean over every ``every`` steps."""
+
+    def __init__(self, every: int):
+        self.every = every
+        self.reset()
+
+    def reset(self) -> None:
+        self._points: list[dict] = []
+        self._sums: dict[str, float] = {}
+        self._last = 0
+
+    def add(self, step: int, logs: dict[str, float]) -> None:
+        self._last = step
+        for k, v in logs.items():
+            self._sums[k] = self._sums.get(k, 0.0) + v
+        self._sums["_n"] = self._sums.get("_n", 0) + 1
+        if step % self.every == 0:
+            self._points.append({"step": step, **_means(self._sums)})
+            self._sums = {}
+
+    def points(self) -> list[dict]:
+        """The epoch's points, a last partial window included."""
+        if self._sums:
+            return [*self._points, {"step": self._last, **_means(self._sums)}]
+        return list(self._points)
+
+
 def _check_finite(train_logs: dict, epoch: int) -> None:
     bad = {k: v for k, v in train_logs.items() if not math.isfinite(v)}
     if bad:
@@ -452,6 +485,7 @@ def _summary(record: dict) -> dict:
         if split in record:
             out[split] = {k: record[split][k] for k in keys}
     out["train"] = record["train"]
+    out["train_curve"] = record.get("train_curve", [])
     return out
 
 

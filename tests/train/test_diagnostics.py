@@ -41,3 +41,27 @@ def test_a_domain_classifier_at_chance_has_not_learned():
     above = learning_report("udabp", _history(udabp=[0.69, 0.60], domain_acc=[0.5, 0.8]), w, w)
     assert above["adaptation"]["learned"] is True
     assert loss_curves([]) == {} and "adaptation" not in learning_report("oracle", [], w, w)
+
+
+def test_a_one_epoch_run_is_judged_on_its_training_curve():
+    # A fine-tuning run of one epoch: its epoch mean alone cannot show a fall, its curve can.
+    w, moved = {"w": torch.ones(3)}, {"w": torch.ones(3) * 1.2}
+    ot = [5.0, 4.9, 4.5, 4.4, 4.0, 3.9, 3.7, 3.6, 3.5, 3.4]
+    acc = [0.70, 0.68, 0.62, 0.60, 0.58, 0.55, 0.54, 0.53, 0.52, 0.51]
+    curve = [
+        {"step": 20 * (k + 1), "ot": o, "imn": 1.0 - 0.05 * k, "ot_mass": 1.5, "domain_acc": a}
+        for k, (o, a) in enumerate(zip(ot, acc, strict=True))
+    ]
+    means = {"ot": sum(ot) / 10, "imn": 0.775, "ot_mass": 1.5, "domain_acc": sum(acc) / 10}
+    history = [{"train": means, "train_curve": curve}]
+    report = learning_report("adaptlps", history, w, moved)
+    assert report["losses"]["ot"]["points"] == 10
+    assert report["losses"]["ot"]["first"] == (5.0 + 4.9) / 2  # the first fifth of the points
+    assert report["losses"]["ot"]["last"] == (3.5 + 3.4) / 2
+    assert report["adaptation"]["learned"] is True
+    assert (
+        learning_report("adaptlps", [{"train": means}], w, moved)["adaptation"]["learned"] is False
+    )
+    udabp = learning_report("udabp", history, w, moved)["adaptation"]["domain_acc"]
+    assert udabp["first"] == (0.70 + 0.68) / 2 and udabp["last"] == (0.52 + 0.51) / 2
+    assert udabp["above_chance"]  # the epoch mean, 0.583, is above 0.55

@@ -178,6 +178,17 @@ def test_checkpoint_from_another_config_is_refused(full_run, shards_dir):
         restore_module(net, _weights(result.out_dir / "last.pt"), "model", "last.pt")
 
 
+def test_a_checkpoint_that_predates_a_key_resumes_at_its_default(full_run):
+    from adaptlps.train.checkpoint import check_same_run
+
+    cfg, result = full_run
+    state = load_checkpoint(result.out_dir / "last.pt")
+    del state["config"]["curve_every"]  # as written before the key existed
+    check_same_run(state, cfg, "last.pt")
+    with pytest.raises(ConfigError, match="curve_every: checkpoint 0, now 7"):
+        check_same_run(state, _cfg(cfg.out_dir, curve_every=7), "last.pt")
+
+
 def test_bad_checkpoint_files(tmp_path):
     with pytest.raises(DataError, match="no checkpoint"):
         load_checkpoint(tmp_path / "none.pt")
@@ -285,6 +296,8 @@ def test_adapter_and_calibration_in_the_loop(shards_dir, tmp_path, monkeypatch):
     ]
     assert any(k.startswith("imn.") for k in moved)  # the adapter's parameters were optimised
     assert {"ot", "imn", "adapt"} <= set(result.history[-1]["train"])
+    curve = result.history[-1]["train_curve"]  # a point per step at 2 steps per epoch
+    assert [p["step"] for p in curve] == [3, 4] and all("ot" in p for p in curve)
     assert {"ot", "imn", "ot_mass", "learned"} <= set(result.learning["adaptation"])
 
 
