@@ -225,6 +225,61 @@ def _calibration_times(runs_dir: Path, timings: dict) -> list[str]:
     ]
 
 
+def _learning(plan: Plan, runs_dir: Path) -> list[str]:
+    # What each run learned (its result.json's ``learning``, train/diagnostics.py): how far the
+    # weights moved and, for the adapting runs, their own terms' start and end on the training
+    # curve with the verdict. A run whose adaptation terms stayed flat says so here.
+    rows = []
+    for run in plan.runs:
+        result = _read_json(runs_dir / run.name / "result.json") or {}
+        learning = result.get("learning") or {}
+        if not learning:
+            continue
+        weights = learning.get("weights", {}).get("relative")
+        losses = learning.get("losses", {})
+        task = [losses[k] for k in ("ce", "lovasz", "center", "offset") if k in losses]
+        task_txt = ", ".join(
+            f"{k} {c['first']:.3f} -> {c['last']:.3f}"
+            for k, c in zip(("ce", "lovasz", "center", "offset"), task, strict=False)
+        )
+        a = learning.get("adaptation")
+        terms, verdict = "", ""
+        if a is not None:
+            parts = [
+                f"{k} {a[k]['first']:.3f} -> {a[k]['last']:.3f}"
+                for k in ("ot", "imn", "gca", "ot_mass")
+                if k in a
+            ]
+            if "domain_acc" in a:
+                d = a["domain_acc"]
+                parts.append(
+                    f"domain accuracy {d['first']:.2f} -> {d['last']:.2f} "
+                    f"(best epoch {d['best']:.2f})"
+                )
+            terms = "; ".join(parts)
+            verdict = "learned" if a.get("learned") else (
+                f"**not learned** (flat: {', '.join(a.get('flat_terms', [])) or 'domain accuracy'})"
+            )  # fmt: skip
+        moved = f"{100 * weights:.1f}%" if weights is not None else "n/a"
+        rows.append(f"| `{run.name}` | {moved} | {task_txt} | {terms} | {verdict} |")
+    if not rows:
+        return []
+    return [
+        "",
+        "## Did the runs learn",
+        "",
+        "Per run: the relative weight change from where it started (||w1 - w0|| / ||w0||), the "
+        "task loss terms and the adaptation terms from the start to the end of its training "
+        "curve (means of its first and last fifth; the curve's points are a tenth of an epoch), "
+        "and the verdict of `train/diagnostics.py`: an adaptation counts as learned when its "
+        "terms fell by 5% or more and, for UDABP, its domain classifier was above chance.",
+        "",
+        "| run | weights moved | task terms | adaptation terms | adaptation |",
+        "|---|---:|---|---|---|",
+        *rows,
+    ]
+
+
 def _verdict(plan: Plan, lookup) -> list[str]:
     gaps = tables.gap_summary(plan, lookup)
     wins, losses, open_ = [], [], []
@@ -445,6 +500,7 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
             "",
             tables.table4(plan, lookup),
         ]
+    L += _learning(plan, runs_dir)
     fidelity = _read_json(runs_dir / "extra" / "fidelity.json")
     if fidelity:
         from adaptlps.preprocess.fidelity import format_fov_line, format_table

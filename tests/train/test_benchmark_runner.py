@@ -96,6 +96,10 @@ def test_every_run_evaluation_and_the_report_on_tiny_stores(tmp_path, write_stor
     report = write_report(plan, shards).read_text()
     assert "## Table II" in report and "| AdaptLPS |" in report
     assert "n/a" not in report.split("## Table II")[1].split("## ")[0].split("Target oracle")[0]
+    learned = report.split("## Did the runs learn")[1].split("\n## ")[0]
+    for run in plan.runs:  # every run's row, with its weights' change and the adapting verdicts
+        assert f"| `{run.name}` | " in learned, run.name
+    assert "ot_mass" in learned and ("learned" in learned or "not learned" in learned)
     figures = cfg.report.parent / "bench-figures"
     assert (figures / "qualitative-synth.png").exists() and (figures / "per-class-pq.png").exists()
 
