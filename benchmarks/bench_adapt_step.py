@@ -1,7 +1,8 @@
 """Where an adapting training step spends its time, against a source-only step on the same data.
 
     python benchmarks/bench_adapt_step.py SHARDS [--runs kitti-to-nuscenes/source-only/s0
-        kitti-to-nuscenes/adaptlps/s0] [--init CHECKPOINT] [--steps 6] [--set KEY=VALUE ...]
+        kitti-to-nuscenes/adaptlps/s0 kitti-to-nuscenes/adaptlps/s0+target_backward=false]
+        [--init CHECKPOINT] [--steps 6] [--set KEY=VALUE ...] [--json FILE]
 
 Each run's settings are those ``make benchmark`` gives it (pipelines.toml's [benchmark] tables,
 ``adaptlps.bench.plan``), ``--set`` overrides applied to every run. The step is the training
@@ -9,10 +10,12 @@ loop's (``adaptlps.train.loop._step_loss``, backward, clipping, optimiser step) 
 beforehand, so the loader's time is apart: it is measured on its own, as the CPU seconds of one
 batch read in this process (the loop reads them in ``workers`` processes beside it).
 
-Inside the step: source forward and task loss; target forward; the adaptation loss and, for
-MS-FSOT, its parts (IMN, the target's pseudo-labels, sampling, costs, the Sinkhorn solve);
-backward; optimiser. Every part is the median over the timed steps; the first steps (warm-up:
-numba compilation, allocator) are left out. ``--init`` starts the model from a checkpoint (e.g. the
+Inside the step: forward with the losses (the source's task loss, the target forward, the
+adaptation loss and its parts: IMN, the target's pseudo-labels, sampling, the OT loss and its
+Sinkhorn solve, GCA, UDABP); backward; optimiser. The runs take their steps in turn (step k of
+every run, then step k + 1), so that they share whatever load the machine has. Every part is the
+median over the timed steps; the first steps (warm-up: numba compilation, allocator) are left
+out. ``--init`` starts the model from a checkpoint (e.g. the
 benchmark's source-only model) so that the pseudo-labels hold the instances a fine-tuning run
 sees; without it the weights are random.
 """
@@ -20,11 +23,12 @@ sees; without it the weights are random.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import time
-from collections import defaultdict
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -43,11 +47,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 class Timer:
-    """Seconds per named part, per step."""
+    """Seconds per named part, per step, of the run being stepped (``current``)."""
 
     def __init__(self):
-        self.step: dict[str, float] = defaultdict(float)
-        self.steps: list[dict[str, float]] = []
+        self.current: dict[str, float] = {}
 
     @contextmanager
     def part(self, name: str):
@@ -55,7 +58,7 @@ class Timer:
         try:
             yield
         finally:
-            self.step[name] += time.perf_counter() - start
+            self.current[name] = self.current.get(name, 0.0) + time.perf_counter() - start
 
     def wrap(self, owner, attr: str, name: str):
         """Time every call of owner.attr as part ``name`` (for the process's lifetime)."""
@@ -68,26 +71,18 @@ class Timer:
 
         setattr(owner, attr, timed)
 
-    def end_step(self) -> None:
-        self.steps.append(dict(self.step))
-        self.step.clear()
-
-    def medians(self, skip: int) -> dict[str, float]:
-        rows = self.steps[skip:]
-        names = dict.fromkeys(k for r in rows for k in r)
-        return {k: statistics.median(r.get(k, 0.0) for r in rows) for k in names}
-
 
 def instrument(timer: Timer) -> None:
     # The adaptation loss's parts, where adapt.py calls them.
+    from adaptlps.train import ot as ot_module
+
     timer.wrap(Adapter, "_imn_loss", "  IMN")
     timer.wrap(Adapter, "_target_labels", "  pseudo-labels")
     timer.wrap(Adapter, "_samples", "  sampling")
-    timer.wrap(adapt_module, "fsot_feature_cost", "  costs")
-    timer.wrap(adapt_module, "ms_fsot_loss", "  OT loss")
-    from adaptlps.train import ot as ot_module
-
+    timer.wrap(adapt_module, "ms_fsot_loss", "  OT loss (costs, plan, transport)")
     timer.wrap(ot_module, "sinkhorn_unbalanced", "    Sinkhorn")
+    timer.wrap(Adapter, "_gca", "  GCA loss")
+    timer.wrap(Adapter, "_udabp", "  UDABP loss")
     timer.wrap(Adapter, "loss", " adaptation loss")
 
 
@@ -98,9 +93,23 @@ def run_config(name: str, overrides: list[str], quick: bool) -> TrainConfig:
     return apply_overrides(cfg, overrides)
 
 
-def bench_run(
-    timer: Timer, cfg: TrainConfig, shards: str, init: str | None, steps: int, warmup: int
-) -> dict:
+@dataclass
+class Bench:
+    """One run's model, optimiser and batches, stepped in turn with the others."""
+
+    cfg: TrainConfig
+    model: torch.nn.Module
+    adapter: Adapter | None
+    optimizer: torch.optim.Optimizer
+    params: list
+    class_weights: torch.Tensor
+    things: torch.Tensor
+    batches: list
+    read: list[float]
+    steps: list[dict] = field(default_factory=list)
+
+
+def setup(cfg: TrainConfig, shards: str, init: str | None, total: int) -> Bench:
     torch.manual_seed(cfg.seed)
     device = torch.device("cpu")
     data = loop._run_data(cfg, shards, 1, None)
@@ -112,16 +121,11 @@ def bench_run(
         if adapter is not None and adapter.target_stats is not None:
             adapter.target_stats.reset_from(model)
     groups = param_groups(cfg, model, adapter)
-    params = [p for g in groups for p in g["params"]]
     optimizer = make_optimizer(cfg, groups)
     for group in optimizer.param_groups:
         group["lr"] = 1e-4 * group["lr_scale"]  # small: the weights barely move while timed
-    class_weights = torch.as_tensor(data.stats.class_weights)
-    things = torch.as_tensor(space.thing_mask())
-
     # The batches, read first; the reading timed on its own (in this process, one core).
     loader_cfg = apply_overrides(cfg, ["workers=0"])
-    total = warmup + steps
     loader = train_loader(data.train_set, data.target_set, loader_cfg, total, total, 0, 0, 1)
     batches, read = [], []
     it = iter(loader)
@@ -129,24 +133,47 @@ def bench_run(
         start = time.process_time()
         batches.append(loop._to_device(next(it), device, memory_format(cfg)))
         read.append(time.process_time() - start)
+    return Bench(
+        cfg,
+        model,
+        adapter,
+        optimizer,
+        [p for g in groups for p in g["params"]],
+        torch.as_tensor(data.stats.class_weights),
+        torch.as_tensor(space.thing_mask()),
+        batches,
+        read,
+    )
 
-    timer.steps.clear()
-    model.train()
-    for k, batch in enumerate(batches):
-        with timer.part("step"):
-            with timer.part(" forward + losses"):
-                loss, _ = loop._step_loss(
-                    model, adapter, batch, cfg, class_weights, things, k / total
-                )
-            with timer.part(" backward"):
-                loss.backward()
-            with timer.part(" optimiser"):
-                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-                optimizer.step()
-                optimizer.zero_grad(set_to_none=True)
-        timer.end_step()
-    out = timer.medians(warmup)
-    out["batch read (CPU s, one process)"] = statistics.median(read[warmup:])
+
+def step(bench: Bench, k: int, timer: Timer) -> None:
+    timer.current = {}
+    bench.model.train()
+    with timer.part("step"):
+        with timer.part(" forward + losses"):
+            loss, _ = loop._step_loss(
+                bench.model,
+                bench.adapter,
+                bench.batches[k],
+                bench.cfg,
+                bench.class_weights,
+                bench.things,
+                k / len(bench.batches),
+            )
+        with timer.part(" backward"):
+            loss.backward()
+        with timer.part(" optimiser"):
+            torch.nn.utils.clip_grad_norm_(bench.params, bench.cfg.grad_clip)
+            bench.optimizer.step()
+            bench.optimizer.zero_grad(set_to_none=True)
+    bench.steps.append(timer.current)
+
+
+def medians(bench: Bench, warmup: int) -> dict[str, float]:
+    rows = bench.steps[warmup:]
+    names = dict.fromkeys(k for r in rows for k in r)
+    out = {k: statistics.median(r.get(k, 0.0) for r in rows) for k in names}
+    out["batch read (CPU s, one process)"] = statistics.median(bench.read[warmup:])
     return out
 
 
@@ -157,32 +184,45 @@ def main() -> None:
         "--runs",
         nargs="+",
         default=["kitti-to-nuscenes/source-only/s0", "kitti-to-nuscenes/adaptlps/s0"],
-        help="benchmark runs whose settings to time (the first is the baseline)",
+        help="benchmark runs whose settings to time (the first is the baseline); RUN+K=V,K=V "
+        "times RUN with those settings changed",
     )
     parser.add_argument("--init", default=None, help="checkpoint to start every run from")
     parser.add_argument("--steps", type=int, default=6)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="the --quick benchmark's settings")
     parser.add_argument("--set", dest="overrides", action="append", default=[])
+    parser.add_argument("--json", default=None, help="also write the medians here")
     args = parser.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, load average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")  # fmt: skip
     timer = Timer()
     instrument(timer)
-    timer_parts = {}
-    for name in args.runs:
-        cfg = run_config(name, args.overrides, args.quick)
-        timer_parts[name] = bench_run(timer, cfg, args.shards, args.init, args.steps, args.warmup)
+    total = args.warmup + args.steps
+    benches = {}
+    for spec in args.runs:
+        name, _, changed = spec.partition("+")
+        overrides = [*args.overrides, *(c for c in changed.split(",") if c)]
+        cfg = run_config(name, overrides, args.quick)
+        label = name.split("/")[1] + (f" +{changed}" if changed else "")
+        benches[label] = setup(cfg, args.shards, args.init, total)
+    for k in range(total):  # the runs in turn, step by step: they share whatever load there is
+        for bench in benches.values():
+            step(bench, k, timer)
     print(f"load average {os.getloadavg()[0]:.2f}")
-    base = timer_parts[args.runs[0]]["step"]
-    names = dict.fromkeys(k for r in timer_parts.values() for k in r)
+    parts = {label: medians(bench, args.warmup) for label, bench in benches.items()}
+    base = next(iter(parts.values()))["step"]
+    names = dict.fromkeys(k for r in parts.values() for k in r)
+    width = {label: max(14, len(label) + 2) for label in parts}
     print(f"\nmedian seconds over {args.steps} steps (after {args.warmup} warm-up)")
-    print(f"{'part':<36}" + "".join(f"{n.split('/')[1]:>14}" for n in args.runs))
+    print(f"{'part':<36}" + "".join(f"{label:>{width[label]}}" for label in parts))
     for k in names:
-        print(f"{k:<36}" + "".join(f"{timer_parts[n].get(k, 0.0):>14.3f}" for n in args.runs))
-    print(f"{'x ' + args.runs[0].split('/')[1] + ' (step)':<36}" + "".join(
-        f"{timer_parts[n]['step'] / base:>14.2f}" for n in args.runs))  # fmt: skip
+        print(f"{k:<36}" + "".join(f"{parts[n].get(k, 0.0):>{width[n]}.3f}" for n in parts))
+    print(f"{'x the first (step)':<36}" + "".join(
+        f"{parts[n]['step'] / base:>{width[n]}.2f}" for n in parts))  # fmt: skip
     print(f"overrides: {args.overrides or 'none'}; init: {args.init or 'random weights'}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"steps": args.steps, "parts": parts}, indent=2))
 
 
 if __name__ == "__main__":

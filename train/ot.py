@@ -656,14 +656,16 @@ def fsot_cost(
 
 @dataclass(frozen=True)
 class FeatureCost:
-    """The cost of :func:`fsot_cost` kept as its feature matrices, for a cheap loss gradient.
+    """The cost of :func:`fsot_cost` kept as its feature matrices, for a cheap loss and gradient.
 
-    ``sum(P * C)`` through an explicit (n, m) cost makes autograd keep and walk back several
-    (n, m) temporaries per term. With the plan a constant, the same value and gradient have a
-    closed form in the features: for ``C_ij = ||x_i - y_j||^2 / c``,
-    ``sum(P * C) = (r . |x|^2 + s . |y|^2 - 2 <x, P y>) / c`` with ``r = P 1`` and ``s = P^T 1``,
-    whose gradient takes two (n, m) x (m, c) products. The solver still gets the matrix, built
-    without gradient (:meth:`matrix`).
+    Each term ``||x_i - y_j||^2 / c`` is a squared distance between the rows scaled by
+    ``1 / sqrt(c)``, so the whole cost is one squared distance between the concatenated scaled
+    rows, ``z_x`` and ``z_y``. The solver's matrix is then a single product of augmented rows,
+    ``[-2 z_x, |z_x|^2, 1] [z_y, 1, |z_y|^2]^T`` (:meth:`matrix`, no gradient), and with the plan
+    a constant the loss has a closed form in the features,
+    ``sum(P * C) = r . |z_x|^2 + s . |z_y|^2 - 2 <z_x, P z_y>`` with ``r = P 1`` and
+    ``s = P^T 1`` (:meth:`transport`): autograd walks back two (n, m) x (m, c) products instead of
+    the (n, m) temporaries of an explicit cost.
 
     Attributes:
         terms: ((x, y), ...): the (n, c_k) source and (m, c_k) target rows of each term.
@@ -682,25 +684,33 @@ class FeatureCost:
         n, m = self.shape
         return n * m
 
+    def _rows(self, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        # The concatenated rows, each term scaled by 1 / sqrt(its channels).
+        zx = torch.cat([x.to(dtype) / math.sqrt(x.shape[1]) for x, _ in self.terms], 1)
+        zy = torch.cat([y.to(dtype) / math.sqrt(y.shape[1]) for _, y in self.terms], 1)
+        return zx, zy
+
     def matrix(self) -> torch.Tensor:
         """The (n, m) cost, detached: what :func:`fsot_cost` returns, without its graph."""
-        with torch.no_grad():
-            return sum(squared_distances(x, y) / x.shape[1] for x, y in self.terms)
+        x0 = self.terms[0][0]
+        dtype = torch.float64 if x0.dtype == torch.float64 else torch.float32
+        with torch.no_grad(), torch.autocast(device_type=x0.device.type, enabled=False):
+            zx, zy = self._rows(dtype)
+            nx, ny = (zx * zx).sum(1, keepdim=True), (zy * zy).sum(1, keepdim=True)
+            left = torch.cat([-2.0 * zx, nx, torch.ones_like(nx)], 1)
+            right = torch.cat([zy, torch.ones_like(ny), ny], 1)
+            return (left @ right.T).clamp_min_(0.0)
 
     def transport(self, plan: torch.Tensor) -> torch.Tensor:
         """sum(plan * cost) with gradient to the features (none to the plan)."""
         plan = plan.detach()
-        total = torch.zeros((), dtype=plan.dtype, device=plan.device)
         with torch.autocast(device_type=plan.device.type, enabled=False):
-            for x, y in self.terms:
-                x, y = x.to(plan.dtype), y.to(plan.dtype)
-                value = (
-                    plan.sum(1) @ (x * x).sum(1)
-                    + plan.sum(0) @ (y * y).sum(1)
-                    - 2.0 * (x * (plan @ y)).sum()
-                )
-                total = total + value / x.shape[1]
-        return total
+            zx, zy = self._rows(plan.dtype)
+            return (
+                plan.sum(1) @ (zx * zx).sum(1)
+                + plan.sum(0) @ (zy * zy).sum(1)
+                - 2.0 * (zx * (plan @ zy)).sum()
+            )
 
 
 def fsot_feature_cost(
