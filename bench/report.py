@@ -546,6 +546,19 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
         for m, v in steps.items():
             L.append(f"| {m} | {v:.2f} | {v / so:.2f} |" if so else f"| {m} | {v:.2f} | |")
         L.append("")
+    step_log = runs_dir / "extra" / "adapt_step.txt"
+    if step_log.exists():
+        L += [
+            "The same steps measured apart (`benchmarks/bench_adapt_step.py`): each method's "
+            "step on batches read beforehand, the methods stepping in turn so that they share "
+            "whatever load the machine had, from the main pair's source-only model; medians in "
+            "seconds, with the parts of the adaptation loss:",
+            "",
+            "```",
+            step_log.read_text().strip(),
+            "```",
+            "",
+        ]
     ot_log = runs_dir / "extra" / "bench_ot.txt"
     if ot_log.exists():
         L += [

@@ -25,7 +25,7 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-from adaptlps.bench.plan import Plan, Run, train_args
+from adaptlps.bench.plan import ADAPTING, Plan, Run, train_args
 from adaptlps.shared.errors import AdaptLPSError
 
 __all__ = ["Runner"]
@@ -214,7 +214,7 @@ class Runner:
             self._timed(f"eval/{run.name}/{ev.name}", seconds)
 
     def extras(self) -> None:
-        """Fidelity of the main pair, PDC against PDC-Lite, our OT solver against POT."""
+        """The extra measurements: fidelity, PDC against PDC-Lite, OT solver, training step."""
         extra = self.runs_dir / "extra"
         extra.mkdir(exist_ok=True)
         main = self.plan.config.main_pair
@@ -273,3 +273,32 @@ class Runner:
             )
             os.replace(tmp, ot_log)
             self._timed("extra/bench_ot", seconds)
+        # The step of each method on the same batches, stepped in turn (they share the load).
+        step_log = extra / "adapt_step.txt"
+        so = self.plan.run(f"{main.name}/source-only/s{self.plan.config.seeds[0]}")
+        if not step_log.exists() and (self.runs_dir / so.name / "best.pt").exists():
+            self._say("training step per method (benchmarks/bench_adapt_step.py)")
+            tmp = extra / "adapt_step.tmp"
+            methods = [so.name] + [
+                self.plan.run(f"{main.name}/{m}/s{self.plan.config.seeds[0]}").name
+                for m in ADAPTING
+            ]
+            args = [
+                str(self.bin / "python"),
+                "benchmarks/bench_adapt_step.py",
+                self.shards,
+                "--runs",
+                *methods,
+                "--init",
+                str(self.runs_dir / so.name / "best.pt"),
+                "--steps",
+                "8",
+                "--json",
+                str(extra / "adapt_step.json"),
+                "--config",
+                str(self.plan.config.config_path),
+                *(["--quick"] if self.plan.config.quick else []),
+            ]
+            seconds = self._command(args, tmp)
+            os.replace(tmp, step_log)
+            self._timed("extra/adapt_step", seconds)

@@ -86,8 +86,8 @@ def instrument(timer: Timer) -> None:
     timer.wrap(Adapter, "loss", " adaptation loss")
 
 
-def run_config(name: str, overrides: list[str], quick: bool) -> TrainConfig:
-    plan = make_plan(load_benchmark(REPO / "pipelines.toml", quick=quick))
+def run_config(name: str, overrides: list[str], quick: bool, config: Path) -> TrainConfig:
+    plan = make_plan(load_benchmark(config, quick=quick))
     run = plan.run(name)
     cfg = TrainConfig.from_dict({**run.settings, "method": run.method}, where=name)
     return apply_overrides(cfg, overrides)
@@ -191,6 +191,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=6)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="the --quick benchmark's settings")
+    parser.add_argument("--config", type=Path, default=REPO / "pipelines.toml")
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     parser.add_argument("--json", default=None, help="also write the medians here")
     args = parser.parse_args()
@@ -203,7 +204,7 @@ def main() -> None:
     for spec in args.runs:
         name, _, changed = spec.partition("+")
         overrides = [*args.overrides, *(c for c in changed.split(",") if c)]
-        cfg = run_config(name, overrides, args.quick)
+        cfg = run_config(name, overrides, args.quick, args.config)
         label = name.split("/")[1] + (f" +{changed}" if changed else "")
         benches[label] = setup(cfg, args.shards, args.init, total)
     for k in range(total):  # the runs in turn, step by step: they share whatever load there is
