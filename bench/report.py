@@ -160,7 +160,8 @@ def _pdc_lite_section(plan: Plan, lookup, shards_dir: Path) -> list[str]:
 
 
 def _step_times(plan: Plan, runs_dir: Path) -> dict[str, float]:
-    # Mean seconds per training step (steps alone, no evaluation) per method, main pair.
+    # Seconds per training step (steps alone, no evaluation) per method, main pair: the median
+    # over the seeds, so that one run slowed by another job on the machine does not set it.
     out = {}
     for method in COMPARED:
         per_step = []
@@ -171,7 +172,7 @@ def _step_times(plan: Plan, runs_dir: Path) -> dict[str, float]:
             if steps and math.isfinite(seconds):
                 per_step.append(seconds / steps)
         if per_step:
-            out[method] = float(np.mean(per_step))
+            out[method] = float(np.median(per_step))
     return out
 
 
@@ -541,7 +542,10 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
     steps = _step_times(plan, runs_dir)
     if steps:
         so = steps.get("source-only")
-        L += ["Training step (steps alone, evaluation excluded), main pair:", ""]
+        L += [
+            "Training step (steps alone, evaluation excluded), main pair, median over the seeds:",
+            "",
+        ]
         L += ["| method | s/step | x source-only |", "|---|---:|---:|"]
         for m, v in steps.items():
             L.append(f"| {m} | {v:.2f} | {v / so:.2f} |" if so else f"| {m} | {v:.2f} | |")
