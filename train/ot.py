@@ -1,4 +1,4 @@
-"""Unbalanced optimal transport in pure torch: the solver and the MS-FSOT loss.
+"""Unbalanced optimal transport: the solver and the MS-FSOT loss.
 
 The solver solves exactly POT's ``ot.unbalanced.sinkhorn_unbalanced(a, b, M, reg, reg_m,
 reg_type="entropy")`` problem (Chizat et al. 2018, "Scaling algorithms for unbalanced optimal
@@ -33,6 +33,13 @@ How this one is fast and float32-safe:
   largest entries be 10-100x less accurate than the measure says). The row marginal of the state
   comes for free from the next iteration's product: checking costs no extra pass over the matrix.
 * Batched over a leading dimension (e.g. the OT scales), so one loop serves all scales.
+* On the CPU each iteration is one compiled sweep over the matrix (``ot_cpu.py``): row i's dot
+  product gives the new u_i, and the same row, still in cache, is added into the column sums. On
+  other devices the same iteration is two torch matrix-vector products.
+
+The MS-FSOT loss keeps its cost as the features (:class:`FeatureCost`): the solver gets the
+matrix without gradient, and the loss ``sum(P * C)`` and its gradient have a closed form in the
+features, so no (n, m) graph is built.
 """
 
 from __future__ import annotations
