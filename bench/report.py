@@ -238,10 +238,10 @@ def _learning(plan: Plan, runs_dir: Path) -> list[str]:
             continue
         weights = learning.get("weights", {}).get("relative")
         losses = learning.get("losses", {})
-        task = [losses[k] for k in ("ce", "lovasz", "center", "offset") if k in losses]
         task_txt = ", ".join(
-            f"{k} {c['first']:.3f} -> {c['last']:.3f}"
-            for k, c in zip(("ce", "lovasz", "center", "offset"), task, strict=False)
+            f"{k} {losses[k]['first']:.3f} -> {losses[k]['last']:.3f}"
+            for k in ("ce", "lovasz", "center", "offset")
+            if k in losses
         )
         a = learning.get("adaptation")
         terms, verdict = "", ""

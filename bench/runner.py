@@ -275,14 +275,12 @@ class Runner:
             self._timed("extra/bench_ot", seconds)
         # The step of each method on the same batches, stepped in turn (they share the load).
         step_log = extra / "adapt_step.txt"
-        so = self.plan.run(f"{main.name}/source-only/s{self.plan.config.seeds[0]}")
-        if not step_log.exists() and (self.runs_dir / so.name / "best.pt").exists():
+        seed = self.plan.config.seeds[0]
+        methods = [f"{main.name}/{m}/s{seed}" for m in ("source-only", *ADAPTING)]
+        init = self.runs_dir / methods[0] / "best.pt"
+        if not step_log.exists() and init.exists():
             self._say("training step per method (benchmarks/bench_adapt_step.py)")
             tmp = extra / "adapt_step.tmp"
-            methods = [so.name] + [
-                self.plan.run(f"{main.name}/{m}/s{self.plan.config.seeds[0]}").name
-                for m in ADAPTING
-            ]
             args = [
                 str(self.bin / "python"),
                 "benchmarks/bench_adapt_step.py",
@@ -290,7 +288,7 @@ class Runner:
                 "--runs",
                 *methods,
                 "--init",
-                str(self.runs_dir / so.name / "best.pt"),
+                str(init),
                 "--steps",
                 "8",
                 "--json",

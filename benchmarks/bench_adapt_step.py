@@ -37,7 +37,7 @@ from adaptlps.bench.plan import load_benchmark, make_plan
 from adaptlps.train import adapt as adapt_module
 from adaptlps.train import loop
 from adaptlps.train.adapt import Adapter, build_adapter
-from adaptlps.train.checkpoint import load_checkpoint, restore_module
+from adaptlps.train.checkpoint import load_checkpoint
 from adaptlps.train.config import TrainConfig, apply_overrides
 from adaptlps.train.data import train_loader
 from adaptlps.train.model import build_model, memory_format
@@ -110,18 +110,20 @@ class Bench:
 
 
 def setup(cfg: TrainConfig, shards: str, init: str | None, total: int) -> Bench:
+    # As train() sets a run up: the data (with the statistics of the model it starts from),
+    # model, adapter, optimiser, and the start's weights (loop._restore).
     torch.manual_seed(cfg.seed)
     device = torch.device("cpu")
-    data = loop._run_data(cfg, shards, 1, None)
+    if init:
+        cfg = apply_overrides(cfg, [f"init_from={init}"])
+    start = load_checkpoint(Path(init)) if init else None
+    data = loop._run_data(cfg, shards, 1, (start or {}).get("data_stats"))
     space = data.space
     model = build_model(cfg, space.num_classes).to(device, memory_format=memory_format(cfg))
     adapter = build_adapter(cfg, model, device)
-    if init:
-        restore_module(model, load_checkpoint(Path(init))["model"], "model", Path(init))
-        if adapter is not None and adapter.target_stats is not None:
-            adapter.target_stats.reset_from(model)
     groups = param_groups(cfg, model, adapter)
     optimizer = make_optimizer(cfg, groups)
+    loop._restore(cfg, None, start, None, model, adapter, optimizer, None)
     for group in optimizer.param_groups:
         group["lr"] = 1e-4 * group["lr_scale"]  # small: the weights barely move while timed
     # The batches, read first; the reading timed on its own (in this process, one core).

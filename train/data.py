@@ -501,36 +501,33 @@ class ShardSet:
         """
         group, i = self._locate(index)
         where = self.stores[int(np.searchsorted(self.offsets, index, side="right") - 1)].path
-        image = _read(group, "range_image", i, where, np.float32)
-        mask = _read(group, "mask", i, where, bool)
+        # The scan's (..., W) arrays, cropped and flipped alike: the labels only where read.
+        scan = {
+            "image": _read(group, "range_image", i, where, np.float32),
+            "mask": _read(group, "mask", i, where, bool),
+        }
         if self.labels:
-            semantic = _read(group, "semantic", i, where, np.int64)
-            instance = _read(group, "instance", i, where, np.int64)
-            if semantic.size and semantic.max() >= len(self.things):
-                raise DataError(
-                    where, f"scan {i}: class id {semantic.max()} outside the label space"
-                )
-        else:
-            semantic = instance = np.zeros(mask.shape, np.int64)  # never returned
-        W = mask.shape[1]
+            scan["semantic"] = _read(group, "semantic", i, where, np.int64)
+            scan["instance"] = _read(group, "instance", i, where, np.int64)
+            top = scan["semantic"].max(initial=0)
+            if top >= len(self.things):
+                raise DataError(where, f"scan {i}: class id {top} outside the label space")
+        W = scan["mask"].shape[1]
         if rng is not None:
             if self.flip and rng.random() < 0.5:
-                image, mask = image[:, :, ::-1].copy(), mask[:, ::-1].copy()
-                semantic, instance = semantic[:, ::-1].copy(), instance[:, ::-1].copy()
-                image[Y_CHANNEL] = -image[Y_CHANNEL]  # mirroring azimuth mirrors y
+                scan = {k: v[..., ::-1].copy() for k, v in scan.items()}
+                scan["image"][Y_CHANNEL] = -scan["image"][Y_CHANNEL]  # mirroring azimuth mirrors y
             if self.crop_width < W:
                 c0 = int(rng.integers(0, W - self.crop_width + 1))
-                cols = slice(c0, c0 + self.crop_width)
-                image, mask = image[:, :, cols], mask[:, cols]
-                semantic, instance = semantic[:, cols], instance[:, cols]
+                scan = {k: v[..., c0 : c0 + self.crop_width] for k, v in scan.items()}
+        image, mask = scan["image"], scan["mask"]
         xyz = np.where(mask[None], image[1:4], 0).astype(np.float32)  # metres, after the flip
         image = (image - self.stats.mean[:, None, None]) / self.stats.std[:, None, None]
         image = np.where(mask[None], image, 0).astype(np.float32)
-        semantic = np.where(mask, semantic, 0)
-        instance = np.where(mask, instance, 0)
         out = {"image": image, "xyz": xyz, "mask": mask, "index": index}
         if self.labels:
-            out["semantic"], out["instance"] = semantic, instance
+            semantic = out["semantic"] = np.where(mask, scan["semantic"], 0)
+            instance = out["instance"] = np.where(mask, scan["instance"], 0)
         if self.targets:
             out["center"], out["offset"] = instance_targets(
                 semantic,

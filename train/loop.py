@@ -207,8 +207,7 @@ def train(
     bar = tqdm(
         total=total_steps, initial=start_step, disable=not (cfg.progress and rank == 0), unit="step"
     )
-    running: dict[str, float] = {}  # sums of the logged terms over the epoch
-    curve = _Curve(cfg.curve_every or max(1, steps_per_epoch // 10))
+    terms = _EpochTerms(cfg.curve_every or max(1, steps_per_epoch // 10))
     t_epoch, step_seconds = time.perf_counter(), 0.0
     stopped_early = early.stopped  # a resumed run that had already stopped stays stopped
 
@@ -239,8 +238,8 @@ def train(
                         "lr": lr_at(cfg, step - 1, total_steps, steps_per_epoch),
                         "time_s": round(time.perf_counter() - t_epoch, 3),
                         "train_s": round(step_seconds, 3),  # the steps alone, no evaluation
-                        "train": _means(running),
-                        "train_curve": curve.points(),
+                        "train": terms.means(),
+                        "train_curve": terms.curve(),
                         **results,
                         "select": {"metric": f"{split}/{metric}", "value": value, **early.state()},
                     }
@@ -252,8 +251,8 @@ def train(
                         checkpoint(best_path)
                 checkpoint(last_path)
             stopped_early = dist.broadcast_flag(early.stopped, world, device)
-            running, t_epoch, step_seconds = {}, time.perf_counter(), 0.0
-            curve.reset()
+            terms.reset()
+            t_epoch, step_seconds = time.perf_counter(), 0.0
             model.train()
             if stopped_early:
                 break
@@ -281,13 +280,9 @@ def train(
             torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
-        logs = {k: float(v) for k, v in logs.items()}
-        for k, v in logs.items():
-            running[k] = running.get(k, 0.0) + v
-        running["_n"] = running.get("_n", 0) + 1
         step_seconds += time.perf_counter() - t_step
         step += 1
-        curve.add(step, logs)
+        terms.add(step, logs)
         bar.update(1)
 
     # 5. The result, and what the run learned.
@@ -435,37 +430,44 @@ def _to_device(batch: dict, device: torch.device, layout=torch.contiguous_format
     return {side: {k: move(k, v) for k, v in b.items()} for side, b in batch.items()}
 
 
-def _means(running: dict[str, float]) -> dict[str, float]:
-    # Each loss term's mean over the epoch's steps (``_n`` counts them).
-    n = max(running.get("_n", 1), 1)
-    return {k: v / n for k, v in running.items() if k != "_n"}
+def _means(sums: dict[str, float]) -> dict[str, float]:
+    # Each term's mean over the steps summed (``_n`` counts them).
+    n = max(sums.get("_n", 1), 1)
+    return {k: v / n for k, v in sums.items() if k != "_n"}
 
 
-class _Curve:
-    """The training curve of an epoch: each logged term's mean over every ``every`` steps."""
+class _EpochTerms:
+    """The logged terms of an epoch: their means over it, and over every ``every`` steps."""
 
     def __init__(self, every: int):
         self.every = every
         self.reset()
 
     def reset(self) -> None:
+        self._epoch: dict[str, float] = {}
+        self._window: dict[str, float] = {}
         self._points: list[dict] = []
-        self._sums: dict[str, float] = {}
         self._last = 0
 
-    def add(self, step: int, logs: dict[str, float]) -> None:
+    def add(self, step: int, logs: dict) -> None:
+        """The logs of the step that brought the run to ``step``."""
+        for sums in (self._epoch, self._window):
+            for k, v in logs.items():
+                sums[k] = sums.get(k, 0.0) + float(v)
+            sums["_n"] = sums.get("_n", 0) + 1
         self._last = step
-        for k, v in logs.items():
-            self._sums[k] = self._sums.get(k, 0.0) + v
-        self._sums["_n"] = self._sums.get("_n", 0) + 1
         if step % self.every == 0:
-            self._points.append({"step": step, **_means(self._sums)})
-            self._sums = {}
+            self._points.append({"step": step, **_means(self._window)})
+            self._window = {}
 
-    def points(self) -> list[dict]:
+    def means(self) -> dict[str, float]:
+        """Each term's mean over the epoch."""
+        return _means(self._epoch)
+
+    def curve(self) -> list[dict]:
         """The epoch's points, a last partial window included."""
-        if self._sums:
-            return [*self._points, {"step": self._last, **_means(self._sums)}]
+        if self._window:
+            return [*self._points, {"step": self._last, **_means(self._window)}]
         return list(self._points)
 
 

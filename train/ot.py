@@ -474,7 +474,8 @@ def _solve(a, b, cost, reg, rho1, rho2, max_iter, tol, translate, tau, omega, po
 def _solve_fused(a, b, cost, reg, rho1, rho2, max_iter, tol, translate, tau, omega, pool):
     # The same iteration on the CPU with one pass over the matrix per iteration (ot_cpu.py). The
     # relaxation factor of an iteration comes from the error measured in the previous one (the
-    # sweep updates u while it measures): the same fixed point, at most an iteration more.
+    # sweep updates u while it measures): the same fixed point, and in bench_ot the same
+    # iteration counts as _solve (19, 20, 19 at n = 1024, 2048, 4096).
     from adaptlps.train import ot_cpu
 
     p = _Problem.of(a, b, reg, rho1, rho2)

@@ -70,11 +70,17 @@ def sweep(
                 kv = tiny
             new = fi1 * (log_a[s, i] - math.log(kv)) - damp1 * f[s, i]
             lu[s, i] = w * new + (1.0 - w) * lu[s, i]
-            eu = row.dtype.type(math.exp(lu[s, i]))
-            for j in range(m):
-                acc[j] += eu * row[j]
+            _add_scaled(acc, row, lu[s, i])
         row_err[s] = worst
     return not underflow
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FAST, inline="always")
+def _add_scaled(acc, row, log_scale):
+    # acc += exp(log_scale) * row: a row's share of the column sums.
+    scale = row.dtype.type(math.exp(log_scale))
+    for j in range(row.shape[0]):
+        acc[j] += scale * row[j]
 
 
 @numba.njit(cache=True, nogil=True, fastmath=_FAST)
@@ -82,14 +88,10 @@ def column_sums(K, lu, row_ok, ktu):
     """The column sums alone: ktu (S, m) = sum_i exp(lu_i) K_i over the real rows."""
     S, n, _ = K.shape
     for s in range(S):
-        acc = ktu[s]
-        acc[:] = 0.0
+        ktu[s, :] = 0.0
         for i in range(n):
             if row_ok[s, i]:
-                eu = K.dtype.type(math.exp(lu[s, i]))
-                row = K[s, i]
-                for j in range(row.shape[0]):
-                    acc[j] += eu * row[j]
+                _add_scaled(ktu[s], K[s, i], lu[s, i])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -180,8 +182,10 @@ def scale_plan(K, lu, lv, r0, r1):
 
 # --- rows split between threads ------------------------------------------------------------------
 
-# Below this many matrix entries the matrix stays in the cache and one thread is faster than two
-# (a thread hand-off costs tens of microseconds; a sweep of 1024 x 1024 costs a few hundred).
+# From this many matrix entries on (8 MB in float32, the measured machine's last-level cache) a
+# sweep is bound by memory bandwidth and the rows are split between threads. Measured with
+# benchmarks/bench_ot.py, two threads against one: 66 against 75 ms at 2048 x 2048, 219 against
+# 319 ms at 4096 x 4096. Below it a sweep takes 0.4-0.5 ms (1024 x 1024), one thread.
 PARALLEL_ENTRIES = 1 << 21
 
 _POOL: ThreadPoolExecutor | None = None

@@ -10,7 +10,8 @@ Everything is vectorised torch over the whole batch: labels are grouped with one
 over 64-bit keys ``(cell or image) << 40 | class << 32 | instance`` and pairs are sampled with one
 sort, no Python loop over pixels or pairs. On the CPU the majority vote of ``downsample_labels``
 is a compiled loop over the cells instead (``_vote``: each cell sorts its own few keys, where the
-torch path sorts every pixel's key of the batch at once; the same labels, 20-40x faster).
+torch path sorts every pixel's key of the batch at once). It gives the same labels; on the 8 calls
+of a benchmark step it took 0.05 s against the torch path's 0.67 s (2 shared cores).
 """
 
 from __future__ import annotations
