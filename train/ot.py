@@ -35,7 +35,9 @@ How this one is fast and float32-safe:
 * Batched over a leading dimension (e.g. the OT scales), so one loop serves all scales.
 * On the CPU each iteration is one compiled sweep over the matrix (``ot_cpu.py``): row i's dot
   product gives the new u_i, and the same row, still in cache, is added into the column sums. On
-  other devices the same iteration is two torch matrix-vector products.
+  other devices the same iteration is two torch matrix-vector products. Outside the loop the CPU
+  reads the cost twice (once for its finiteness check and c-transforms, once to build the kernel)
+  and the plan once (scaling it and checking it in the same pass).
 
 The MS-FSOT loss keeps its cost as the features (:class:`FeatureCost`): the solver gets the
 matrix without gradient, and the loss ``sum(P * C)`` and its gradient have a closed form in the
@@ -55,6 +57,8 @@ import torch
 
 from adaptlps.shared.errors import AdaptLPSError
 from adaptlps.train.config import OT_REG_TYPES
+
+_NONFINITE_COST = "sinkhorn_unbalanced: the cost has non-finite entries"
 
 __all__ = [
     "FeatureCost",
@@ -213,8 +217,8 @@ def sinkhorn_unbalanced(
         tol = 1e-9 if dtype == torch.float64 else 1e-5
     if not bool(((a > 0).any(-1) & (b > 0).any(-1)).all()):
         raise ValueError("every problem needs some positive mass in both a and b")
-    if not _all_finite(cost):
-        raise AdaptLPSError("sinkhorn_unbalanced: the cost has non-finite entries")
+    if not fused and not _all_finite(cost):  # the fused solver checks in its first pass
+        raise AdaptLPSError(_NONFINITE_COST)
 
     with torch.no_grad():
         a = a.detach().to(dtype).contiguous()
@@ -225,12 +229,12 @@ def sinkhorn_unbalanced(
         pool = _Threads(threads if cost.device.type == "cpu" else None)
         args = (float(reg), rho1, rho2, max_iter, tol, translate, absorb_tau, omega, pool)
         try:
-            plan, info = solve(a, b, cost, *args)
-            if dtype == torch.float32 and not _all_finite(plan):
+            plan, info, finite = solve(a, b, cost, *args)
+            if dtype == torch.float32 and not finite:
                 # Rare float32 breakdowns (a row whose mass underflows again right after an
                 # absorption, seen once in a benchmark run): solve again in float64, which has
                 # the range to follow the potentials, and hand back float32.
-                plan, info = solve(a.double(), b.double(), cost.double(), *args)
+                plan, info, finite = solve(a.double(), b.double(), cost.double(), *args)
                 plan = plan.float()
                 info = dataclasses.replace(
                     info,
@@ -242,7 +246,7 @@ def sinkhorn_unbalanced(
         finally:
             pool.restore()
 
-    if not _all_finite(plan):
+    if not finite:
         raise AdaptLPSError("sinkhorn_unbalanced: the plan is not finite (are all costs finite?)")
     if not info.converged:
         message = (
@@ -468,7 +472,7 @@ def _solve(a, b, cost, reg, rho1, rho2, max_iter, tol, translate, tau, omega, po
         log_v=(g + reg * lv) / reg,
         omega=info_omega,
     )
-    return plan, info
+    return plan, info, _all_finite(plan)
 
 
 def _solve_fused(a, b, cost, reg, rho1, rho2, max_iter, tol, translate, tau, omega, pool):
@@ -480,19 +484,24 @@ def _solve_fused(a, b, cost, reg, rho1, rho2, max_iter, tol, translate, tau, ome
 
     p = _Problem.of(a, b, reg, rho1, rho2)
     masks = (p.row_ok, p.col_ok) if p.padded else None
-    f, g = _c_transforms(cost, p.row_ok, p.col_ok, p.padded, pool)
-    kernel = _build(cost, f, g, reg, masks, pool, torch.empty_like(cost))
+    vec = {k: getattr(p, k).numpy() for k in ("row_ok", "col_ok", "log_a", "log_b")}
+    chunks = ot_cpu.row_chunks(cost.numpy(), pool.wide)
+    # One read of the cost checks it and gives the c-transforms (see _c_transforms).
+    f, g, finite = ot_cpu.parallel_c_transforms(
+        chunks, cost.numpy(), vec["row_ok"], vec["col_ok"], p.padded
+    )
+    if not finite:
+        raise AdaptLPSError(_NONFINITE_COST)
+    kernel = _build(cost, torch.from_numpy(f), torch.from_numpy(g), reg, masks, pool,
+                    torch.empty_like(cost))  # fmt: skip
     # numpy views of the same memory: the kernel is rebuilt in place by torch, read by numba.
     K = kernel.numpy()
-    f, g = f.numpy().copy(), g.numpy().copy()
-    vec = {k: getattr(p, k).numpy() for k in ("row_ok", "col_ok", "log_a", "log_b")}
     a_np, b_np = a.numpy(), b.numpy()
     floor_a, floor_b = p.floor_a[:, 0].numpy(), p.floor_b[:, 0].numpy()
     S, n, m = K.shape
     lu, lv = np.zeros((S, n), K.dtype), np.zeros((S, m), K.dtype)
     ktu, row_err = np.empty((S, m), K.dtype), np.empty(S, np.float64)
     col_err, err = np.full(S, np.inf), np.full(S, np.inf)
-    chunks = ot_cpu.row_chunks(K, pool.wide)
     absorptions, iterations = 1, 0
 
     def absorb():
@@ -538,7 +547,7 @@ def _solve_fused(a, b, cost, reg, rho1, rho2, max_iter, tol, translate, tau, ome
             absorb()
         w = relax.update(worst, tol)
 
-    ot_cpu.parallel_scale_plan(chunks, K, lu, lv)
+    finite = ot_cpu.parallel_scale_plan(chunks, K, lu, lv)
     f_t, g_t = torch.from_numpy(f + reg * lu), torch.from_numpy(g + reg * lv)
     info = SinkhornInfo(
         iterations=iterations,
@@ -549,7 +558,7 @@ def _solve_fused(a, b, cost, reg, rho1, rho2, max_iter, tol, translate, tau, ome
         log_v=g_t / reg,
         omega=relax.omega,
     )
-    return kernel, info
+    return kernel, info, finite
 
 
 def _col_cmin(cost, f, row_ok, chunk=512):

@@ -167,10 +167,46 @@ def _masked_lse(log_x, pot, lscale, ok, reg, inv):
     return top + math.log(total)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, fastmath=_FAST)
+def c_transforms(C, row_ok, col_ok, padded, f, g, r0, r1):
+    """Rows r0..r1, one read of the cost: its finiteness and the c-transforms.
+
+    Writes f (rows r0..r1) = min_j C_ij over the real columns (0 on padding) and lowers g (S, m)
+    to min_i (C_ij - f_i) over these real rows (the caller fills g with +inf first). Returns
+    whether every entry, padding included, is finite.
+    """
+    S, _, m = C.shape
+    big = np.finfo(C.dtype).max
+    nonfinite = C.dtype.type(0.0)
+    for s in range(S):
+        for i in range(r0, r1):
+            row = C[s, i]
+            low = big
+            # x * 0 is 0 for finite x and NaN otherwise: a check that vectorises.
+            for j in range(m):
+                nonfinite += row[j] * 0.0
+            if padded:
+                for j in range(m):
+                    if col_ok[s, j] and row[j] < low:
+                        low = row[j]
+            else:
+                for j in range(m):
+                    low = min(low, row[j])
+            if padded and not row_ok[s, i]:
+                f[s, i] = 0.0
+                continue
+            f[s, i] = low
+            gs = g[s]
+            for j in range(m):
+                gs[j] = min(gs[j], row[j] - low)
+    return nonfinite == 0.0
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FAST)
 def scale_plan(K, lu, lv, r0, r1):
-    """In place, rows r0..r1: K_ij *= exp(lu_i) exp(lv_j), the plan."""
+    """In place, rows r0..r1: K_ij *= exp(lu_i) exp(lv_j), the plan; whether it is finite."""
     S, _, m = K.shape
+    nonfinite = K.dtype.type(0.0)
     for s in range(S):
         ev = np.exp(lv[s])
         for i in range(r0, r1):
@@ -178,6 +214,8 @@ def scale_plan(K, lu, lv, r0, r1):
             row = K[s, i]
             for j in range(m):
                 row[j] *= eu * ev[j]
+                nonfinite += row[j] * 0.0
+    return nonfinite == 0.0
 
 
 # --- rows split between threads ------------------------------------------------------------------
@@ -227,11 +265,28 @@ def parallel_sweep(chunks, args, w, strict, ktu, row_err) -> bool:
     return ok
 
 
-def parallel_scale_plan(chunks, K, lu, lv) -> None:
-    """:func:`scale_plan` over the row chunks, concurrently."""
+def parallel_scale_plan(chunks, K, lu, lv) -> bool:
+    """:func:`scale_plan` over the row chunks, concurrently; whether the plan is finite."""
     if len(chunks) == 1:
-        scale_plan(K, lu, lv, *chunks[0])
-        return
+        return scale_plan(K, lu, lv, *chunks[0])
     jobs = [_pool(len(chunks)).submit(scale_plan, K, lu, lv, r0, r1) for r0, r1 in chunks]
-    for job in jobs:
-        job.result()
+    return all([job.result() for job in jobs])
+
+
+def parallel_c_transforms(chunks, C, row_ok, col_ok, padded) -> tuple[np.ndarray, np.ndarray, bool]:
+    """:func:`c_transforms` over the row chunks, concurrently: (f, g, whether C is finite)."""
+    S, n, m = C.shape
+    f = np.zeros((S, n), C.dtype)
+    parts = [np.full((S, m), np.inf, C.dtype) for _ in chunks]
+    args = (C, row_ok, col_ok, padded, f)
+    if len(chunks) == 1:
+        finite = c_transforms(*args, parts[0], *chunks[0])
+    else:
+        jobs = [
+            _pool(len(chunks)).submit(c_transforms, *args, part, r0, r1)
+            for part, (r0, r1) in zip(parts, chunks, strict=True)
+        ]
+        finite = all([job.result() for job in jobs])
+    g = np.min(parts, axis=0) if len(parts) > 1 else parts[0]
+    g[~col_ok] = 0.0
+    return f, g, finite

@@ -316,11 +316,12 @@ def test_a_float32_breakdown_is_solved_again_in_float64(monkeypatch, backend):
 
     def flaky(a_, b_, cost_, *args):
         dtypes.append(cost_.dtype)
-        plan, info = real(a_, b_, cost_, *args)
+        plan, info, finite = real(a_, b_, cost_, *args)
         if cost_.dtype == torch.float32:  # as the float32 breakdown seen in a benchmark run
             plan = plan.clone()
             plan[0, 0, 0] = math.nan
-        return plan, info
+            finite = False
+        return plan, info, finite
 
     monkeypatch.setattr(ot_module, name, flaky)
     plan, info = sinkhorn_unbalanced(
@@ -392,3 +393,30 @@ def test_feature_cost_gives_the_loss_and_gradient_of_the_explicit_cost():
         assert torch.allclose(ge, gc, rtol=1e-4, atol=1e-6)
     assert fsot_feature_cost(*feats[0]).shape == (40, 30)
     assert torch.allclose(fsot_feature_cost(*feats[0]).matrix(), fsot_cost(*feats[0]).detach())
+
+
+@backends
+@pytest.mark.parametrize("value", [math.nan, INF, -INF])
+def test_a_non_finite_cost_entry_anywhere_is_refused(backend, value):
+    # Also in a padded row and in the second thread's rows: the fused solver checks the cost in
+    # the same pass that gives its c-transforms.
+    a, b, cost = (torch.tensor(x, dtype=torch.float32) for x in random_problem(4, 1100, 1000))
+    a, b, cost = a.repeat(2, 1), b.repeat(2, 1), cost.repeat(2, 1, 1)
+    a[1, 5] = 0.0
+    for where in [(0, 3, 7), (1, 5, 2), (1, 1099, 999)]:
+        bad = cost.clone()
+        bad[where] = value
+        with pytest.raises(AdaptLPSError, match="non-finite"):
+            sinkhorn_unbalanced(a, b, bad, 0.1, 1.0, threads=2, backend=backend)
+
+
+def test_the_plan_pass_reports_a_non_finite_plan():
+    from adaptlps.train import ot_cpu
+
+    kernel = np.ones((1, 4, 5), np.float32)
+    zeros_u, zeros_v = np.zeros((1, 4), np.float32), np.zeros((1, 5), np.float32)
+    assert ot_cpu.scale_plan(kernel.copy(), zeros_u, zeros_v, 0, 4)
+    kernel[0, 2, 3] = math.inf
+    assert not ot_cpu.scale_plan(kernel.copy(), zeros_u, zeros_v, 0, 4)
+    # exp(100) overflows float32: the scaled plan is not finite though the kernel is.
+    assert not ot_cpu.scale_plan(np.ones((1, 4, 5), np.float32), zeros_u + 100.0, zeros_v, 0, 4)
