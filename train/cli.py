@@ -117,8 +117,9 @@ def _device_preset(cfg: TrainConfig, config_file, overrides) -> TrainConfig:
     "--role",
     default="target",
     show_default=True,
-    type=click.Choice(["target", "source"]),
-    help="Which stores: the dataset's scans as target, or as source (in-domain tests).",
+    type=click.Choice(["target", "source", "virtual"]),
+    help="Which stores: the dataset's scans as target, as source (in-domain tests), or the "
+    "run's virtual scans.",
 )
 def eval_main(checkpoint, shards_dir, json_path, split, calibration, workers, dataset, role):
     """Evaluate CHECKPOINT on the target stores in SHARDS_DIR; print the PQ table."""

@@ -30,6 +30,9 @@ from adaptlps.train.model import autocast, build_model, memory_format
 from adaptlps.train.postprocess import panoptic_from_outputs, to_points
 
 CALIBRATIONS = ("none", "pdc-lite", "pdc")
+# Whose scans an evaluation reads: the real target scans, the real source scans (in-domain), or
+# the virtual scans the run trained on.
+ROLES = ("target", "source", "virtual")
 
 
 @torch.no_grad()
@@ -219,7 +222,12 @@ class _PreparedBatches:
 
 @dataclass
 class EvalModel:
-    """A checkpoint ready to evaluate: its network (recalibrated if asked), adapter and setting."""
+    """A checkpoint ready to evaluate: its network (recalibrated if asked), adapter and setting.
+
+    ``adapter`` is what the scans evaluated go through first: the run's target adapter (IMN) for
+    target scans, None for source and virtual scans (IMN maps target intensities onto the
+    source's; applied to source-side scans it would distort them).
+    """
 
     model: torch.nn.Module
     adapter: torch.nn.Module | None
@@ -251,8 +259,13 @@ def load_for_evaluation(
     cfg = config_of(state, path)
     if workers is not None:
         cfg = dataclasses.replace(cfg, workers=workers)
-    if role not in ("target", "source"):
-        raise ConfigError(f"role must be target or source, got {role!r}")
+    if role not in ROLES:
+        raise ConfigError(f"role must be one of {', '.join(ROLES)}, got {role!r}")
+    if dataset and role == "virtual":
+        raise ConfigError(
+            "a virtual evaluation reads the run's own virtual stores; --dataset names a source "
+            "or target dataset"
+        )
     if dataset:
         cfg = dataclasses.replace(cfg, **{f"{role}_dataset": dataset})
     device = device or device_of(cfg)
@@ -278,10 +291,12 @@ def load_for_evaluation(
     if calibration != "none":
         cal = ShardSet(find_stores(cfg, shards_dir, role, "train"), stats, space, targets=False)
     mode = "first" if calibration == "pdc-lite" else "all"
-    if role == "target":  # the run's target statistics apply to target scans only
+    if role == "target":  # the run's target statistics and IMN apply to target scans only
         model = target_model(model, adapter, cal, cfg, device, mode)
-    elif cal is not None:
-        model = calibrated(model, adapter, cal, cfg, device, mode=mode)
+    else:
+        adapter = None
+        if cal is not None:
+            model = calibrated(model, None, cal, cfg, device, mode=mode)
     return EvalModel(model, adapter, cfg, space, stats, calibration, device)
 
 
@@ -303,7 +318,10 @@ def evaluate_checkpoint(
             norm) or ``pdc`` (every batch norm, progressively).
         workers: loader processes (default: the checkpoint's).
         dataset: evaluate on this dataset's stores instead of the run's (cross-domain tests).
-        role: ``target`` (the real scans projected with their own sensor) or ``source``.
+        role: ``target`` (the real scans projected with their own sensor), ``source`` (in-domain
+            tests) or ``virtual`` (the virtual scans the run trained on; with ``pdc-lite``
+            calibrated on its virtual training scans: PDC-Lite's control, which should change
+            next to nothing).
 
     Returns:
         ``{"checkpoint", "split", "calibration", "label_space",

@@ -10,7 +10,7 @@ from adaptlps.train.calibration import running_stats_kept
 from adaptlps.train.checkpoint import config_of, load_checkpoint, restore_module
 from adaptlps.train.config import ModelConfig, TrainConfig
 from adaptlps.train.data import ShardSet, collate, compute_stats, find_stores, select_stores
-from adaptlps.train.evaluate import evaluate_checkpoint
+from adaptlps.train.evaluate import evaluate_checkpoint, load_for_evaluation
 from adaptlps.train.loop import train
 from adaptlps.train.losses import panoptic_loss
 from adaptlps.train.metrics import PanopticEvaluator
@@ -299,6 +299,26 @@ def test_adapter_and_calibration_in_the_loop(shards_dir, tmp_path, monkeypatch):
     curve = result.history[-1]["train_curve"]  # a point per step at 2 steps per epoch
     assert [p["step"] for p in curve] == [3, 4] and all("ot" in p for p in curve)
     assert {"ot", "imn", "ot_mass", "learned"} <= set(result.learning["adaptation"])
+
+
+def test_virtual_scans_are_evaluated_as_the_run_selected_on_them(shards_dir, tmp_path):
+    # role "virtual" reads the run's own virtual stores, without the target adapter (IMN maps
+    # target intensities): its PQ is the run's logged source_val. With PDC-Lite it recalibrates
+    # on the virtual training scans (PDC-Lite's control).
+    cfg = _cfg(tmp_path / "run", method="adaptlps", epochs=1, steps_per_epoch=1, pdc_lite=True)
+    result = train(cfg, shards_dir)
+    ckpt = result.out_dir / "last.pt"
+    assert load_for_evaluation(ckpt, shards_dir, "none", "target").adapter is not None
+    assert load_for_evaluation(ckpt, shards_dir, "none", "virtual").adapter is None
+    plain = evaluate_checkpoint(ckpt, shards_dir, calibration="none", role="virtual")
+    logged = load_checkpoint(ckpt)["history"][-1]["source_val"]
+    assert plain["metrics"]["PQ"] == pytest.approx(logged["PQ"], abs=1e-12)
+    assert plain["metrics"]["mIoU"] == pytest.approx(logged["mIoU"], abs=1e-12)
+    control = evaluate_checkpoint(ckpt, shards_dir, calibration="pdc-lite", role="virtual")
+    assert control["calibration"] == "pdc-lite" and control["role"] == "virtual"
+    assert control["metrics"]["scans"] == plain["metrics"]["scans"]
+    with pytest.raises(ConfigError, match="own virtual stores"):
+        load_for_evaluation(ckpt, shards_dir, "none", "virtual", dataset="kitti")
 
 
 @pytest.mark.parametrize("backward", [True, False])
