@@ -19,7 +19,10 @@ The runs (paper section IV; ``P`` a pair ``S -> T``, ``k`` a seed):
   source-only, GCA, UDABP and AdaptLPS with class-based sampling.
 
 Every run is evaluated on T's validation scans (and Table I's cross-domain and in-domain tests);
-``Eval.calibration`` says whether PDC-Lite recalibrates first.
+``Eval.calibration`` says whether PDC-Lite recalibrates first. PDC-Lite's control, on the first
+seed of every pair: source-only and AdaptLPS on P's virtual validation scans, as trained and with
+PDC-Lite calibrated on P's virtual training scans (the domain it was trained on: it should change
+next to nothing).
 """
 
 from __future__ import annotations
@@ -233,6 +236,15 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
             extra.update(semantic_only=True, label_space="sem13")
         return extra
 
+    def control(seed: int) -> tuple[Eval, ...]:
+        # PDC-Lite's control: calibrated on the domain the model was trained on.
+        if seed != first:
+            return ()
+        return (
+            Eval("virtual", "", role="virtual"),
+            Eval("virtual-pdc-lite", "", role="virtual", calibration="pdc-lite"),
+        )
+
     # Table II (and Table I's cross-domain rows of the pairs): per pair and seed.
     for pair in cfg.pairs:
         seeds = cfg.seeds if pair == cfg.main_pair else (first,)
@@ -246,6 +258,7 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
                     evals=(
                         Eval("target", pair.target),
                         Eval("target-pdc-lite", pair.target, calibration="pdc-lite"),
+                        *control(seed),
                     ),
                     tags=("table2", pair.name, "source-only", seed),
                 )
@@ -260,7 +273,7 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
                         evals=(
                             Eval("target", pair.target, calibration="auto"),
                             *(
-                                (Eval("target-no-calibration", pair.target),)
+                                (Eval("target-no-calibration", pair.target), *control(seed))
                                 if method == "adaptlps"
                                 else ()
                             ),

@@ -109,6 +109,10 @@ def _names(pairs: list[str]) -> str:
     return ", ".join(pairs) if pairs else "none"
 
 
+# The largest PQ change (a fraction) of PDC-Lite's control that the report calls next to nothing.
+CONTROL_TOLERANCE = 0.01
+
+
 def _pdc_lite_section(plan: Plan, lookup, shards_dir: Path) -> list[str]:
     # What PDC-Lite does per pair, beside how far the target's inputs sit from the virtual scans'
     # (the first batch norm sees exactly these channels).
@@ -126,7 +130,8 @@ def _pdc_lite_section(plan: Plan, lookup, shards_dir: Path) -> list[str]:
             f"{virtual['z_m']:.2f} / {target['z_m']:.2f}",
             f"{virtual['intensity']:.3f} / {target['intensity']:.3f}",
         ]
-        for without, with_ in (e["no adaptation"], e["adaptlps"]):
+        for key in ("no adaptation", "adaptlps", "control no adaptation", "control adaptlps"):
+            without, with_ = e[key]
             cells.append(
                 "n/a"
                 if math.isnan(without) or math.isnan(with_)
@@ -135,8 +140,29 @@ def _pdc_lite_section(plan: Plan, lookup, shards_dir: Path) -> list[str]:
         rows.append(f"| {pair.name} | " + " | ".join(cells) + " |")
     if not rows:
         return []
-    helps_both = [p for p, e in effect.items() if all(w > wo for wo, w in e.values())]
+    models = ("no adaptation", "adaptlps")
+    helps_both = [p for p, e in effect.items() if all(e[k][1] > e[k][0] for k in models)]
     hurts_ours = [p for p, e in effect.items() if e["adaptlps"][1] < e["adaptlps"][0]]
+    moves = [
+        abs(e[f"control {k}"][1] - e[f"control {k}"][0])
+        for e in effect.values()
+        for k in models
+        if not any(math.isnan(x) for x in e[f"control {k}"])
+    ]
+    control = "The control (PDC-Lite on the virtual scans) has not run."
+    if moves:
+        control = (
+            "The control, PDC-Lite calibrated on the virtual training scans and evaluated on the "
+            "virtual validation scans (the domain the models were trained on; first seed), moves "
+            f"PQ by at most {100 * max(moves):.1f} points: "
+        ) + (
+            "the recalibration itself changes next to nothing, so what it does on the target "
+            "comes from the target's statistics."
+            if max(moves) <= CONTROL_TOLERANCE
+            else "more than the recalibration should on its own training domain (the running "
+            "statistics of training and the recalibrated ones differ), so part of its effect on "
+            "the target is not the target's."
+        )
     return [
         "## PDC-Lite and the input statistics",
         "",
@@ -145,8 +171,9 @@ def _pdc_lite_section(plan: Plan, lookup, shards_dir: Path) -> list[str]:
         "against real target validation scans (20 scans each; means over pixels with a return).",
         "",
         "| pair | returns | range (m) | z (m) | intensity | PQ no adaptation: without -> with "
-        "PDC-Lite | PQ AdaptLPS: without -> with PDC-Lite |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "PDC-Lite | PQ AdaptLPS: without -> with PDC-Lite | control, virtual val: no "
+        "adaptation | control: AdaptLPS |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
         *rows,
         "",
         f"PDC-Lite raises PQ for both models on: {_names(helps_both)}; it lowers AdaptLPS's "
@@ -155,6 +182,8 @@ def _pdc_lite_section(plan: Plan, lookup, shards_dir: Path) -> list[str]:
         "urban), and the cause of the drops is not isolated. PQ counts a segment only above "
         "0.5 IoU, so a drop to 0 means no segment matched, not that nothing was recognised "
         "(compare mIoU in Table II).",
+        "",
+        control,
         "",
     ]
 

@@ -151,7 +151,11 @@ def table2(plan: Plan, lookup: Lookup, pair: str) -> str:
 
 
 def pdc_lite_effect(plan: Plan, lookup: Lookup) -> dict[str, dict[str, tuple[float, float]]]:
-    """Pair -> {"no adaptation", "adaptlps"} -> (PQ without, PQ with PDC-Lite), seed means."""
+    """Pair -> {"no adaptation", "adaptlps"} -> (PQ without, PQ with PDC-Lite), seed means.
+
+    Also "control no adaptation" and "control adaptlps": the same on the pair's virtual
+    validation scans, PDC-Lite calibrated on its virtual training scans (first seed only).
+    """
     out = {}
     for pair in plan.config.pairs:
         so, ours = _seeds(plan, pair.name, "source-only"), _seeds(plan, pair.name, "adaptlps")
@@ -162,6 +166,11 @@ def pdc_lite_effect(plan: Plan, lookup: Lookup) -> dict[str, dict[str, tuple[flo
                 _mean_pq(lookup, ours, "target"),
             ),
         }
+        for name, runs in (("no adaptation", so), ("adaptlps", ours)):
+            out[pair.name][f"control {name}"] = (
+                _mean_pq(lookup, runs, "virtual"),
+                _mean_pq(lookup, runs, "virtual-pdc-lite"),
+            )
     return out
 
 

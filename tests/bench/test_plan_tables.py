@@ -168,3 +168,34 @@ def test_pdc_lite_effect_and_its_section(full, tmp_path):
     assert effect["kitti-to-nuscenes"]["no adaptation"] == pytest.approx((0.10, 0.20))
     assert effect["kitti-to-nuscenes"]["adaptlps"] == pytest.approx((0.40, 0.30))
     assert _pdc_lite_section(full, lookup, tmp_path) == []  # no stores: no section
+
+
+def test_pdc_lite_control_is_planned_and_reported(full, tmp_path, monkeypatch):
+    from adaptlps.bench import report
+
+    first = full.config.seeds[0]
+    for run in full.runs:
+        controls = [e for e in run.evals if e.role == "virtual"]
+        seed = run.tags[3] if run.tags and run.tags[0] == "table2" else None
+        if seed == first and run.method in ("source-only", "adaptlps"):
+            assert [(e.name, e.calibration) for e in controls] == [
+                ("virtual", "none"),
+                ("virtual-pdc-lite", "pdc-lite"),
+            ], run.name
+        else:
+            assert controls == [], run.name
+    stats = {"returns": 0.5, "range_m": 10.0, "z_m": -1.0, "intensity": 0.2}
+    monkeypatch.setattr(report, "input_statistics", lambda path: stats)
+
+    def section(control_move):
+        def lookup(run, ev):
+            pq = {"target": 0.1, "target-pdc-lite": 0.2, "target-no-calibration": 0.1}
+            pq |= {"virtual": 0.35, "virtual-pdc-lite": 0.35 + control_move}
+            return {"PQ": pq[ev]} if ev in pq else None
+
+        return "\n".join(report._pdc_lite_section(full, lookup, tmp_path))
+
+    text = section(-0.004)
+    assert "| 35.0 -> 34.6 | 35.0 -> 34.6 |" in text
+    assert "at most 0.4 points: the recalibration itself changes next to nothing" in text
+    assert "more than the recalibration should" in section(0.03)
