@@ -1,7 +1,8 @@
 """The benchmark's plan: which runs and evaluations make the paper's tables, from pipelines.toml.
 
 A pure function of the configuration (``make_plan``): no file is read but pipelines.toml, nothing
-is run. The runner executes the plan in order; the tables read what the evaluations wrote.
+is run. The runner executes the plan in order, every table's first seed before any later seed;
+the tables read what the evaluations wrote.
 
 The runs (paper section IV; ``P`` a pair ``S -> T``, ``k`` a seed):
 
@@ -383,6 +384,9 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
                     tags=("table3", method),
                 )
             )
+    # Breadth first: every table's first-seed runs before any later seed (a fine-tuning run
+    # keeps its seed's source-only run before it), so a partial run already reports every table.
+    runs.sort(key=lambda run: cfg.seeds.index(run.settings["seed"]))
     return Plan(cfg, tuple(runs))
 
 

@@ -23,6 +23,9 @@ def test_the_repository_plan_is_complete_and_ordered(full):
     for k, run in enumerate(full.runs):
         if run.init_from:
             assert run.init_from in names[:k], run.name  # trained before its user
+    # Breadth first: every first-seed run (oracles, Table I, III and IV too) before a later seed.
+    seeds = [full.config.seeds.index(r.settings["seed"]) for r in full.runs]
+    assert seeds == sorted(seeds) and seeds.count(0) > len(seeds) // 2
     cfg = full.config
     assert [p.name for p in cfg.pairs] == [
         "kitti-to-nuscenes",
