@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from adaptlps.shared.geometry import make_pose, rotation_aligning
@@ -69,6 +70,51 @@ class RoadPlane:
         return make_pose(R, np.array([0.0, 0.0, self.offset - target_height_m]))
 
 
+def road_candidates(points: np.ndarray, below_m: float, max_radius_m: float) -> np.ndarray:
+    """The road-plane candidates of a scan, (M, 3) float64, in their order.
+
+    They are the finite points at least ``below_m`` below the sensor and within ``max_radius_m``
+    of it horizontally (one compiled pass over the scan).
+    """
+    pts = np.asarray(points)
+    if pts.dtype not in (np.float32, np.float64):
+        pts = pts.astype(np.float64)
+    return pts[_candidate_index(pts, float(below_m), float(max_radius_m))].astype(np.float64)
+
+
+@numba.njit(cache=True, nogil=True)
+def _candidate_index(pts, below_m, max_radius_m):
+    keep = np.empty(pts.shape[0], np.int64)
+    k = 0
+    for i in range(pts.shape[0]):
+        x, y, z = float(pts[i, 0]), float(pts[i, 1]), float(pts[i, 2])
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            continue
+        if z < -below_m and math.hypot(x, y) < max_radius_m:
+            keep[k] = i
+            k += 1
+    return keep[:k]
+
+
+@numba.njit(cache=True, nogil=True)
+def _score_planes(cand, normals, offsets, threshold):
+    # Per hypothesis: candidates within the threshold of the plane, and those below it.
+    k = normals.shape[0]
+    within = np.zeros(k, np.int64)
+    under = np.zeros(k, np.int64)
+    for h in range(k):
+        a, b, c, d = normals[h, 0], normals[h, 1], normals[h, 2], offsets[h]
+        n_in = 0
+        n_under = 0
+        for i in range(cand.shape[0]):
+            signed = cand[i, 0] * a + cand[i, 1] * b + cand[i, 2] * c + d
+            n_in += abs(signed) < threshold
+            n_under += signed < -threshold
+        within[h] = n_in
+        under[h] = n_under
+    return within, under
+
+
 def fit_road_plane(
     points: np.ndarray,
     max_normal_angle_deg: float = 10.0,
@@ -113,10 +159,8 @@ def fit_road_plane(
         The RoadPlane; when no plausible plane exists, ``ok`` is False, the normal +Z and the
         offset NaN.
     """
-    pts = np.asarray(points, np.float64)
     rng = np.random.default_rng(seed)
-    finite = np.isfinite(pts).all(axis=1)
-    cand = pts[finite & (pts[:, 2] < -below_m) & (np.hypot(pts[:, 0], pts[:, 1]) < max_radius_m)]
+    cand = road_candidates(points, below_m, max_radius_m)
     failed = RoadPlane(np.array([0.0, 0.0, 1.0]), float("nan"), 0.0, 0, ok=False)
     if len(cand) < max(3, min_inliers):
         return failed
@@ -138,13 +182,9 @@ def fit_road_plane(
         return failed
     offsets = -np.einsum("ij,ij->i", normals, tri[:, 0])
 
-    # Score all hypotheses at once: (K, M) distances in float32 to halve the memory traffic.
-    signed = cand.astype(np.float32) @ normals.T.astype(np.float32) + offsets.astype(np.float32)
-    dist = np.abs(signed)
-    counts = (dist < distance_threshold_m).sum(axis=0)
-    under = (signed < -distance_threshold_m).sum(axis=0)
+    # Every hypothesis against every candidate, in one compiled pass (no (M, K) temporaries).
+    counts, under = _score_planes(cand, normals, offsets, float(distance_threshold_m))
     best = int(np.argmax(counts - below_weight * under))
-    inliers = cand[dist[:, best] < distance_threshold_m]
 
     # Least-squares refinement: two rounds of SVD on the inliers of a tighter band, so that
     # curb faces and low objects next to the road do not tilt the fit (with the full threshold a

@@ -32,7 +32,7 @@ from adaptlps.preprocess.stages.job import Job
 from adaptlps.preprocess.stages.parts import parts_dir, run_part
 from adaptlps.preprocess.stages.scans import iter_scans
 from adaptlps.shared.errors import DataError
-from adaptlps.shared.estimation import RoadPlane, fit_road_plane
+from adaptlps.shared.estimation import RoadPlane, fit_road_plane, road_candidates
 from adaptlps.shared.store import write_array
 
 VERSION = 4
@@ -64,13 +64,11 @@ def estimate_road_plane(points: np.ndarray, cfg: PoseConfig, frame: int = 0) -> 
     # RANSAC's inlier band (10 cm) takes in curb and sidewalk edges, which tilt the least-squares
     # plane by a few tenths of a degree: enough to put a virtual beam 15 cm off at 30 m. Refit
     # on the points within a tighter band around it, twice.
-    pts = np.asarray(points, np.float32)
-    cand = pts[(pts[:, 2] < -cfg.below_m) & (pts[:, 0] ** 2 + pts[:, 1] ** 2 < cfg.max_radius_m**2)]
+    cand = road_candidates(points, cfg.below_m, cfg.max_radius_m)
     if len(cand) > REFINE_POINTS:
         # A seeded subsample: the refit needs thousands of points, not a hundred thousand.
         rng = np.random.default_rng(cfg.seed + int(frame))
         cand = cand[np.sort(rng.choice(len(cand), REFINE_POINTS, replace=False))]
-    cand = cand.astype(np.float64)
     normal, offset = plane.normal, plane.offset
     cos_max = math.cos(math.radians(cfg.max_normal_angle_deg))
     for _ in range(2):
