@@ -246,6 +246,19 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
             Eval("virtual-pdc-lite", "", role="virtual", calibration="pdc-lite"),
         )
 
+    # Oracles: one per target dataset (first seed), the upper bound of Table II: first, since
+    # every pair's gap is measured against them.
+    for target in dict.fromkeys(p.target for p in cfg.pairs):
+        pair = next(p for p in cfg.pairs if p.target == target)
+        runs.append(
+            Run(
+                f"{target}/oracle",
+                "oracle",
+                settings(pair, first, cfg.source_steps),
+                evals=(Eval("target", target),),
+                tags=("oracle", target),
+            )
+        )
     # Table II (and Table I's cross-domain rows of the pairs): per pair and seed.
     for pair in cfg.pairs:
         seeds = cfg.seeds if pair == cfg.main_pair else (first,)
@@ -282,18 +295,6 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
                         tags=("table2", pair.name, method, seed),
                     )
                 )
-    # Oracles: one per target dataset (first seed), the upper bound of Table II.
-    for target in dict.fromkeys(p.target for p in cfg.pairs):
-        pair = next(p for p in cfg.pairs if p.target == target)
-        runs.append(
-            Run(
-                f"{target}/oracle",
-                "oracle",
-                settings(pair, first, cfg.source_steps),
-                evals=(Eval("target", target),),
-                tags=("oracle", target),
-            )
-        )
     # Table I: each source dataset trained on its own scans, tested in-domain and on its targets.
     for source in dict.fromkeys(p.source for p in cfg.pairs):
         pair = next(p for p in cfg.pairs if p.source == source)
