@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from statistics import median
 
 from adaptlps.bench.plan import ADAPTING, Plan, Run, train_args
 from adaptlps.shared.errors import AdaptLPSError
@@ -184,9 +185,27 @@ class Runner:
             args.append("--resume")
         elif out.exists():
             shutil.rmtree(out)  # a run that never checkpointed: start it again
-        self._say(f"train {run.name} ({run.method}, {run.settings['steps']} steps)")
+        self._say(f"train {run.name} ({run.method}, {run.settings['steps']} steps){self._eta()}")
         seconds = self._command(args, out.parent / f"{out.name}.train.log")
         self._timed(f"train/{run.name}", seconds, steps=run.settings["steps"])
+
+    def _eta(self) -> str:
+        # The runs left and their time at the measured seconds per step: the median over the
+        # runs trained so far, from scratch and fine-tuning apart (a fine-tuning step also runs
+        # the target side and the adaptation loss).
+        rates: dict[bool, list[float]] = {False: [], True: []}
+        left: list[Run] = []
+        for r in self.plan.runs:
+            t = self.timings.get(f"train/{r.name}")
+            if t and t.get("steps"):
+                rates[bool(r.init_from)].append(t["seconds"] / t["steps"])
+            elif not (self.runs_dir / r.name / "result.json").exists():
+                left.append(r)
+        if not all(rates.values()):
+            return f"; {len(left)} runs left"
+        rate = {k: median(v) for k, v in rates.items()}
+        seconds = sum(rate[bool(r.init_from)] * r.settings["steps"] for r in left)
+        return f"; {len(left)} runs left, about {seconds / 3600:.1f} h of training"
 
     def evaluate(self, run: Run) -> None:
         """The run's evaluations of its best checkpoint (each skipped when done)."""

@@ -180,3 +180,18 @@ def test_the_data_step_streams_the_script_and_keeps_the_first_timing(tmp_path, w
     script.write_text("exit 3\n")
     with pytest.raises(subprocess.CalledProcessError):
         runner.data()
+
+
+def test_the_runner_says_what_is_left(tmp_path, write_store):
+    plan, shards = _tiny_plan(tmp_path, write_store)
+    runner = Runner(plan, Path.cwd(), log=lambda _: None, shards=shards)
+    assert runner._eta() == f"; {len(plan.runs)} runs left"  # nothing measured yet
+    done = [plan.run("synth/source-only/s0"), plan.run("synth/adaptlps/s0")]
+    for run, seconds in zip(done, (1800.0, 300.0), strict=True):
+        (plan.config.runs_dir / run.name).mkdir(parents=True)
+        (plan.config.runs_dir / run.name / "result.json").write_text("{}")
+        runner.timings[f"train/{run.name}"] = {"seconds": seconds, "steps": run.settings["steps"]}
+    left = [r for r in plan.runs if r not in done]
+    rate = {False: 1800.0 / 2, True: 300.0 / 1}  # seconds per step, from scratch / fine-tuning
+    hours = sum(rate[bool(r.init_from)] * r.settings["steps"] for r in left) / 3600
+    assert runner._eta() == f"; {len(left)} runs left, about {hours:.1f} h of training"
