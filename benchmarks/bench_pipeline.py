@@ -8,6 +8,13 @@
         at once, sampled); then every stage again in this process for its CPU milliseconds per
         scan (--skip-stage-cpu leaves that out).
 
+        Measured (2 cores, nothing else running; 6c4a6b3): 4.89 virtual scans/s, 365 CPU-ms a
+        virtual scan; per stage, serially, CPU-ms a scan: pose 51.5 (source) and 36.6 (target),
+        map 65.3, mesh 43.9 (Qhull's Delaunay about 70% of it), raycast 67.6, intensity 29.0,
+        shards 16.0. After the compiled road-plane candidates and RANSAC scoring (8f6219a) the
+        pose stage took 24.6 and 26.5 in a run whose unchanged stages ran 1.5x slower (the
+        machine's speed drifts); no end-to-end figure of it is comparable.
+
     python benchmarks/bench_pipeline.py throughput --frames 4500 --skip-stage-cpu
         The same end to end on a KITTI-00-length sequence of the synthetic world: the peak of
         all processes at once is what a 2-worker ``virtual-scans`` needs (target <= 12 GB).
