@@ -8,6 +8,7 @@ timings, the extra measurements); nothing is typed in. The page is rebuilt from 
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
 import json
 import math
 import os
@@ -337,6 +338,18 @@ def _verdict(plan: Plan, lookup) -> list[str]:
     return lines
 
 
+def _result_stamps(runs_dir: Path, names) -> dict[str, str] | None:
+    # Each run's result.json digest (it names the commit and the best epoch), None if one is
+    # missing: what a drawn figure is tied to.
+    stamps = {}
+    for name in names:
+        path = runs_dir / name / "result.json"
+        if not path.exists():
+            return None
+        stamps[name] = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    return stamps
+
+
 def _figures(plan: Plan, runs_dir: Path, shards_dir: Path, fig_dir: Path, lookup) -> list[str]:
     from adaptlps.bench.qualitative import predict_scan, target_scan
 
@@ -344,9 +357,17 @@ def _figures(plan: Plan, runs_dir: Path, shards_dir: Path, fig_dir: Path, lookup
     seed = plan.config.seeds[0]
     # Qualitative panels as the paper's Fig. 3, one per pair: the middle scan of the validation
     # sequence (a fixed choice, not the most flattering one).
+    drawn_path = runs_dir / "extra" / "figures.json"
+    drawn = _read_json(drawn_path) or {}
     for pair in plan.config.pairs:
         names = {m: f"{pair.name}/{m}/s{seed}" for m in COMPARED}
+        path = fig_dir / f"qualitative-{pair.name}.png"
+        stamps = _result_stamps(runs_dir, names.values())
         if not all((runs_dir / n / "best.pt").exists() for n in names.values()):
+            # The checkpoints stayed on the machine that trained them (they are not tracked):
+            # the panel drawn there stands while its runs' results are the same.
+            if stamps is not None and drawn.get(path.name) == stamps and path.exists():
+                out.append(f"![qualitative {pair.name}]({path.parent.name}/{path.name})")
             continue
         pq = {m: tables.value(lookup(n, "target"), "PQ") for m, n in names.items()}
         best = max(BASELINES, key=lambda m: -1.0 if math.isnan(pq[m]) else pq[m])
@@ -361,7 +382,7 @@ def _figures(plan: Plan, runs_dir: Path, shards_dir: Path, fig_dir: Path, lookup
             "AdaptLPS": predict_scan(ckpt, shards_dir, index),
         }
         path = figures.qualitative_panels(
-            fig_dir / f"qualitative-{pair.name}.png",
+            path,
             scan["range_m"],
             scan["mask"],
             scan["semantic"],
@@ -372,6 +393,9 @@ def _figures(plan: Plan, runs_dir: Path, shards_dir: Path, fig_dir: Path, lookup
             f"{best.upper()} is the best baseline on this pair",
         )
         out.append(f"![qualitative {pair.name}]({path.parent.name}/{path.name})")
+        drawn[path.name] = stamps
+        drawn_path.parent.mkdir(parents=True, exist_ok=True)
+        drawn_path.write_text(json.dumps(drawn, indent=2, sort_keys=True) + "\n")
     main = plan.config.main_pair.name
     methods = {m: tables.METHOD_NAMES[m] for m in COMPARED}
     results = {}

@@ -8,6 +8,10 @@ benchmark resumes (a training run killed half-way resumes from its last.pt):
 * a run: ``<runs_dir>/<run>/result.json``; an evaluation: ``<run>/eval-<name>.json``;
 * the measurements: ``<runs_dir>/extra/*.json|txt``.
 
+The results are small and meant to be committed, so that a run longer than a machine's session is
+resumed on another: the runner writes ``<runs_dir>/.gitignore``, which leaves out logs, temporary
+files and every checkpoint but those a later step reads (``kept_checkpoints``).
+
 Training and evaluation run as the commands a user types (``adaptlps-train``, ``adaptlps-eval``),
 one process each, their output in ``<run>/train.log`` and ``<run>/eval-<name>.log``. Wall times go
 to ``<runs_dir>/timings.json``.
@@ -29,7 +33,33 @@ from statistics import median
 from adaptlps.bench.plan import ADAPTING, Plan, Run, train_args
 from adaptlps.shared.errors import AdaptLPSError
 
-__all__ = ["Runner"]
+__all__ = ["Runner", "kept_checkpoints"]
+
+
+def kept_checkpoints(plan: Plan) -> list[str]:
+    """The runs whose ``best.pt`` a later step reads.
+
+    They are the fine-tuning runs' starting models and the main pair's first-seed source-only and
+    AdaptLPS models (the extra measurements).
+
+    The report's qualitative figures read checkpoints too, but once drawn a figure is reused
+    while its runs' results are unchanged (``report._figures``), so theirs need not travel.
+    """
+    main, seed = plan.config.main_pair.name, plan.config.seeds[0]
+    names = {r.init_from for r in plan.runs if r.init_from}
+    names |= {f"{main}/source-only/s{seed}", f"{main}/adaptlps/s{seed}"}
+    return sorted(n for n in names if any(r.name == n for r in plan.runs))
+
+
+GITIGNORE = """\
+# Written by adaptlps-benchmark. What a benchmark run leaves here is small and tracked, so that a
+# run longer than a machine's session is committed part-done and resumed on another; left out
+# are logs, temporary files and the checkpoints no later step reads.
+*.log
+*.tmp
+*.tmp-*
+*.pt
+"""
 
 
 class Runner:
@@ -55,6 +85,8 @@ class Runner:
         self.runs_dir = plan.config.runs_dir
         self.runs_dir.mkdir(parents=True, exist_ok=True)
         self.timings_path = self.runs_dir / "timings.json"
+        keep = "".join(f"!/{name}/best.pt\n" for name in kept_checkpoints(plan))
+        (self.runs_dir / ".gitignore").write_text(GITIGNORE + keep)
         self.timings = (
             json.loads(self.timings_path.read_text()) if self.timings_path.exists() else {}
         )

@@ -1,12 +1,15 @@
 """The benchmark's runner and report end to end on tiny synthetic shard stores."""
 
+import json
+import subprocess
 from pathlib import Path
 
 import pytest
 
-from adaptlps.bench.plan import BenchmarkConfig, Pair, make_plan
-from adaptlps.bench.report import write_report
-from adaptlps.bench.runner import Runner
+from adaptlps.bench.plan import COMPARED, BenchmarkConfig, Pair, make_plan
+from adaptlps.bench.report import _figures, _result_stamps, write_report
+from adaptlps.bench.runner import Runner, kept_checkpoints
+from adaptlps.bench.tables import file_lookup
 
 
 def _tiny_plan(tmp_path, write_store):
@@ -195,3 +198,45 @@ def test_the_runner_says_what_is_left(tmp_path, write_store):
     rate = {False: 1800.0 / 2, True: 300.0 / 1}  # seconds per step, from scratch / fine-tuning
     hours = sum(rate[bool(r.init_from)] * r.settings["steps"] for r in left) / 3600
     assert runner._eta() == f"; {len(left)} runs left, about {hours:.1f} h of training"
+
+
+def test_the_results_folder_keeps_only_the_checkpoints_a_later_step_reads(tmp_path, write_store):
+    plan, shards = _tiny_plan(tmp_path, write_store)
+    Runner(plan, Path.cwd(), log=lambda _: None, shards=shards)
+    runs_dir = plan.config.runs_dir
+    kept = kept_checkpoints(plan)
+    assert kept == ["synth/adaptlps/s0", "synth/source-only/s0"]
+    files = [f"{r.name}/{f}" for r in plan.runs for f in ("best.pt", "last.pt", "result.json")]
+    files += ["timings.json", "extra/fidelity.json", "synth/gca/s0.train.log", "timings.tmp"]
+    for f in files:
+        (runs_dir / f).parent.mkdir(parents=True, exist_ok=True)
+        (runs_dir / f).write_text("x")
+    subprocess.run(["git", "init", "-q", str(runs_dir)], check=True)
+    out = subprocess.run(
+        ["git", "-C", str(runs_dir), "check-ignore", "--stdin"],
+        input="\n".join(files),
+        capture_output=True,
+        text=True,
+    ).stdout.split()
+    shown = {f"{name}/best.pt" for name in kept}
+    assert set(out) == {f for f in files if f.endswith((".pt", ".log", ".tmp")) and f not in shown}
+
+
+def test_a_drawn_panel_stands_while_its_runs_are_unchanged(tmp_path, write_store):
+    plan, shards = _tiny_plan(tmp_path, write_store)
+    runs_dir, fig_dir = plan.config.runs_dir, tmp_path / "figures"
+    names = [f"synth/{m}/s0" for m in COMPARED]
+    for name in names:
+        (runs_dir / name).mkdir(parents=True)
+        (runs_dir / name / "result.json").write_text('{"commit": "a"}')
+    fig_dir.mkdir()
+    (fig_dir / "qualitative-synth.png").write_bytes(b"drawn on the machine that trained")
+    (runs_dir / "extra").mkdir()
+    drawn = {"qualitative-synth.png": _result_stamps(runs_dir, names)}
+    (runs_dir / "extra" / "figures.json").write_text(json.dumps(drawn))
+    panel = "![qualitative synth](figures/qualitative-synth.png)"
+    # No checkpoint here (they are not tracked): the panel drawn from these results stands ...
+    assert panel in _figures(plan, runs_dir, shards, fig_dir, file_lookup(runs_dir))
+    # ... and not once one of its runs was trained again.
+    (runs_dir / names[-1] / "result.json").write_text('{"commit": "b"}')
+    assert panel not in _figures(plan, runs_dir, shards, fig_dir, file_lookup(runs_dir))
