@@ -38,6 +38,21 @@ def _conv_bn(cin: int, cout: int, kernel: int = 3, stride=(1, 1)) -> nn.Sequenti
     )
 
 
+class PointwiseStrided(nn.Conv2d):
+    """A strided 1x1 convolution, computed as the subsampling and then a 1x1 convolution.
+
+    The same numbers as ``nn.Conv2d(cin, cout, 1, stride)``, and the same parameters: forward and
+    both gradients bit for bit where the stride divides the image (the network's sizes); else the
+    weight gradient is summed in another order (float rounding). It avoids a fault of oneDNN on
+    AVX-512 CPUs (torch 2.13): the backward pass of a strided channels-last 1x1 convolution of
+    fewer than 16 channels corrupts the heap (``free(): invalid next size``, the process aborts).
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        rows, cols = self.stride
+        return F.conv2d(x[:, :, ::rows, ::cols], self.weight, self.bias)
+
+
 class ResidualBlock(nn.Module):
     """Two 3x3 convolutions with batch norm and an identity (or 1x1 projection) shortcut."""
 
@@ -50,7 +65,7 @@ class ResidualBlock(nn.Module):
         self.shortcut = None
         if cin != cout or tuple(stride) != (1, 1):
             self.shortcut = nn.Sequential(
-                nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout)
+                PointwiseStrided(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout)
             )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102

@@ -1,3 +1,5 @@
+import itertools
+
 import pytest
 import torch
 
@@ -54,3 +56,50 @@ def test_gradients_reach_every_parameter(tiny):
     missing = [n for n, p in tiny.named_parameters() if p.grad is None]
     assert not missing
     tiny.zero_grad(set_to_none=True)
+
+
+def test_the_strided_shortcut_is_a_strided_1x1_convolution():
+    from adaptlps.train.model import PointwiseStrided
+
+    torch.manual_seed(0)
+    cases = [(16, 32, (2, 2)), (16, 16, (1, 2)), (32, 48, (2, 1))]
+    for (cin, cout, stride), (H, W) in itertools.product(cases, ((16, 64), (15, 33))):
+        ours = PointwiseStrided(cin, cout, 1, stride, bias=False)
+        plain = torch.nn.Conv2d(cin, cout, 1, stride, bias=False)
+        plain.load_state_dict(ours.state_dict())
+        x = torch.randn(2, cin, H, W).to(memory_format=torch.channels_last)
+        x.requires_grad_()
+        y, y_ref = ours(x), plain(x)
+        assert y.shape == y_ref.shape and torch.equal(y, y_ref)
+        g = torch.randn_like(y)
+        (gx, gw), (gx_ref, gw_ref) = (
+            torch.autograd.grad(out, (x, conv.weight), g)
+            for out, conv in ((y, ours), (y_ref, plain))
+        )
+        assert torch.equal(gx, gx_ref)
+        if H % 2 == 0 and W % 2 == 0:  # the network's sizes: bit for bit
+            assert torch.equal(gw, gw_ref)
+        else:  # the weight gradient summed in another order
+            torch.testing.assert_close(gw, gw_ref, rtol=1e-5, atol=1e-5 * gw_ref.abs().max())
+
+
+def test_a_narrow_channels_last_model_trains(tmp_path):
+    # oneDNN's strided 1x1 backward with < 16 channels aborts the process on AVX-512 CPUs; the
+    # shortcut avoids it. In a child process, so that a regression fails this test alone.
+    import subprocess
+    import sys
+
+    code = (
+        "import torch\n"
+        "from adaptlps.train.config import ModelConfig\n"
+        "from adaptlps.train.model import PanopticNet\n"
+        "m = PanopticNet(ModelConfig(width=8, decoder_width=16, head_width=8))\n"
+        "m = m.to(memory_format=torch.channels_last)\n"
+        "x = torch.randn(2, 5, 32, 128).to(memory_format=torch.channels_last)\n"
+        "for _ in range(3):\n"
+        "    out = m(x)\n"
+        "    sum(v.square().mean() for v in out.values() if torch.is_tensor(v)).backward()\n"
+        "print('trained')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0 and "trained" in done.stdout, done.stderr[-500:]
