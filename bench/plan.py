@@ -351,6 +351,19 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
                     tags=("table4", "M6-e2e", seed),
                 )
             )
+            # M6 with the target forward run without gradient (target_backward = false): a
+            # cheaper step, the adaptation losses moving the network through the source
+            # features only; its PQ is what the saving costs.
+            runs.append(
+                Run(
+                    f"{pair.name}/ablation-M6-nograd/s{seed}",
+                    "adaptlps",
+                    settings(pair, seed, cfg.adapt_steps, **cfg.adapt, target_backward=False),
+                    init_from=so,
+                    evals=(Eval("target", pair.target, calibration="auto"),),
+                    tags=("table4", "M6-nograd", seed),
+                )
+            )
             runs.append(
                 Run(
                     f"{pair.name}/ablation-M5/s{seed}",

@@ -192,10 +192,13 @@ def _pdc_lite_section(plan: Plan, lookup, shards_dir: Path) -> list[str]:
 def _step_times(plan: Plan, runs_dir: Path) -> dict[str, float]:
     # Seconds per training step (steps alone, no evaluation) per method, main pair: the median
     # over the seeds, so that one run slowed by another job on the machine does not set it.
+    main = plan.config.main_pair.name
+    groups = {m: plan.tagged("table2", main, m) for m in COMPARED}
+    groups["adaptlps, target without gradient"] = plan.tagged("table4", "M6-nograd")
     out = {}
-    for method in COMPARED:
+    for method, runs in groups.items():
         per_step = []
-        for run in plan.tagged("table2", plan.config.main_pair.name, method):
+        for run in runs:
             recs = _records(runs_dir / run.name / "metrics.jsonl")
             seconds = sum(r.get("train_s", math.nan) for r in recs)
             steps = recs[-1]["step"] if recs else 0  # fine-tuning runs count from 0 too
@@ -550,7 +553,9 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
             "map of the target intensities onto the source's (its affine part fitted like "
             "batch-norm statistics). The last row is M6 with the paper's IMN, trained end to end "
             "only (`imn_weight = 0`); its M3 would be M2 itself, since without an adaptation "
-            "loss no gradient reaches IMN.",
+            "loss no gradient reaches IMN. The row after it is M6 with the target forward run "
+            "without gradient (`target_backward = false`, the cheaper step of the timings): the "
+            "adaptation losses then move the network through the source features only.",
             "",
             tables.table4(plan, lookup),
         ]

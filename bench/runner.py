@@ -328,6 +328,8 @@ class Runner:
         step_log = extra / "adapt_step.txt"
         seed = self.plan.config.seeds[0]
         methods = [f"{main.name}/{m}/s{seed}" for m in ("source-only", *ADAPTING)]
+        nograd = f"{main.name}/ablation-M6-nograd/s{seed}"
+        methods += [nograd] if any(r.name == nograd for r in self.plan.runs) else []
         init = self.runs_dir / methods[0] / "best.pt"
         if not step_log.exists() and init.exists():
             self._say("training step per method (benchmarks/bench_adapt_step.py)")

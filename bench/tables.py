@@ -208,6 +208,7 @@ ABLATION = (  # name, (PC, IMN, PDC-Lite, MS-FSOT, IAS), (run kind, evaluation)
     ("M5", (1, 1, 1, 1, 0), ("ablation-M5", "target")),
     ("M6", (1, 1, 1, 1, 1), ("adaptlps", "target")),
     ("M6, IMN end to end", (1, 1, 1, 1, 1), ("ablation-M6-imn-e2e", "target")),
+    ("M6, target forward without gradient", (1, 1, 1, 1, 1), ("ablation-M6-nograd", "target")),
 )
 
 

@@ -37,9 +37,12 @@ def test_the_repository_plan_is_complete_and_ordered(full):
     assert len(full.tagged("table2", "kitti-to-pandaset", "adaptlps")) == 1
     assert {r.tags[1] for r in full.tagged("oracle")} == {"nuscenes", "pandaset"}
     assert {r.tags[1] for r in full.tagged("table1")} == {"kitti", "nuscenes"}
-    assert len(full.tagged("table4")) == 4 * len(cfg.seeds)
+    assert len(full.tagged("table4")) == 5 * len(cfg.seeds)
     for run in full.tagged("table4", "M6-e2e"):
         assert run.settings["imn_weight"] == 0.0 and run.init_from.endswith(f"s{run.tags[2]}")
+    for run in full.tagged("table4", "M6-nograd"):
+        assert run.settings["target_backward"] is False
+        assert run.init_from.endswith(f"s{run.tags[2]}")
     assert [r.tags[1] for r in full.tagged("table3")] == ["source-only", "gca", "udabp", "adaptlps"]
     # the published baselines run without AdaptLPS's components
     for run in full.tagged("table2", main, "gca") + full.tagged("table2", main, "udabp"):
@@ -136,8 +139,9 @@ def test_table4_marks_the_components(full):
     text = tables.table4(full, lambda run, ev: None)
     lines = text.splitlines()
     assert lines[2].startswith("| M1 |  |  |  |  |  |")
-    assert lines[-2].startswith("| M6 | ✓ | ✓ | ✓ | ✓ | ✓ |")
-    assert lines[-1].startswith("| M6, IMN end to end | ✓ | ✓ | ✓ | ✓ | ✓ |")
+    assert lines[-3].startswith("| M6 | ✓ | ✓ | ✓ | ✓ | ✓ |")
+    assert lines[-2].startswith("| M6, IMN end to end | ✓ | ✓ | ✓ | ✓ | ✓ |")
+    assert lines[-1].startswith("| M6, target forward without gradient | ✓ | ✓ | ✓ | ✓ | ✓ |")
 
 
 def test_settings_keys_are_train_config_fields(full):
