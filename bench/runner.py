@@ -211,7 +211,13 @@ class Runner:
         """One training run (skipped when done; resumed when interrupted)."""
         out = self.runs_dir / run.name
         if (out / "result.json").exists():
-            return
+            if (out / "best.pt").exists() or all(
+                (out / f"eval-{ev.name}.json").exists() for ev in run.evals
+            ):
+                return
+            # Trained on another machine, which left before evaluating it: its checkpoint did
+            # not travel (.gitignore), so train it again.
+            shutil.rmtree(out)
         args = [str(self.bin / "adaptlps-train"), self.shards, *train_args(run, self.runs_dir)]
         if (out / "last.pt").exists():
             args.append("--resume")

@@ -240,3 +240,27 @@ def test_a_drawn_panel_stands_while_its_runs_are_unchanged(tmp_path, write_store
     # ... and not once one of its runs was trained again.
     (runs_dir / names[-1] / "result.json").write_text('{"commit": "b"}')
     assert panel not in _figures(plan, runs_dir, shards, fig_dir, file_lookup(runs_dir))
+
+
+def test_a_run_trained_elsewhere_but_not_evaluated_is_trained_again(tmp_path, write_store):
+    plan, shards = _tiny_plan(tmp_path, write_store)
+    runner = Runner(plan, Path.cwd(), log=lambda _: None, shards=shards)
+    commands = []
+    runner._command = lambda args, log: commands.append(args) or 1.0
+    run = plan.run("synth/gca/s0")
+    out = plan.config.runs_dir / run.name
+    out.mkdir(parents=True)
+    (out / "result.json").write_text("{}")
+    (out / "best.pt").write_text("x")
+    runner.train(run)  # its checkpoint is here: only the evaluations are left
+    assert commands == []
+    (out / "best.pt").unlink()  # the results came through git, the checkpoint did not
+    runner.train(run)
+    assert len(commands) == 1 and commands[0][0].endswith("adaptlps-train")
+    assert not out.exists()  # started again from nothing
+    out.mkdir()
+    (out / "result.json").write_text("{}")
+    for ev in run.evals:
+        (out / f"eval-{ev.name}.json").write_text("{}")
+    runner.train(run)  # evaluated too: nothing left to do
+    assert len(commands) == 1
