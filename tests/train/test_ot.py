@@ -420,3 +420,22 @@ def test_the_plan_pass_reports_a_non_finite_plan():
     assert not ot_cpu.scale_plan(kernel.copy(), zeros_u, zeros_v, 0, 4)
     # exp(100) overflows float32: the scaled plan is not finite though the kernel is.
     assert not ot_cpu.scale_plan(np.ones((1, 4, 5), np.float32), zeros_u + 100.0, zeros_v, 0, 4)
+
+
+@pytest.mark.parametrize("m", [1, 7, 16, 33, 100])
+@pytest.mark.parametrize("padded", [False, True])
+def test_the_c_transforms_are_the_row_and_column_minima(m, padded):
+    from adaptlps.train import ot_cpu
+
+    rng = np.random.default_rng(m)
+    S, n = 2, 9
+    C = rng.normal(size=(S, n, m)).astype(np.float32)
+    row_ok = rng.random((S, n)) > 0.3 if padded else np.ones((S, n), bool)
+    col_ok = rng.random((S, m)) > 0.3 if padded else np.ones((S, m), bool)
+    col_ok[:, 0] = True  # every problem keeps a real column
+    f, g = np.zeros((S, n), np.float32), np.full((S, m), np.inf, np.float32)
+    assert ot_cpu.c_transforms(C, row_ok, col_ok, padded, f, g, 0, n)
+    big = np.finfo(np.float32).max
+    f_ref = np.where(row_ok, np.where(col_ok[:, None, :], C, big).min(2), 0.0)
+    g_ref = np.where(row_ok[:, :, None], C - f_ref[:, :, None], np.inf).min(1)
+    assert np.array_equal(f, f_ref) and np.array_equal(g, g_ref)
