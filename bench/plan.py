@@ -339,41 +339,26 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
                     tags=("table4", "M3", seed),
                 )
             )
-            # M6 with the paper's IMN, trained end to end only (no regression of its own). Its
-            # M3 would equal M2: without an adaptation loss nothing reaches IMN.
-            runs.append(
-                Run(
-                    f"{pair.name}/ablation-M6-imn-e2e/s{seed}",
-                    "adaptlps",
-                    settings(pair, seed, cfg.adapt_steps, **cfg.adapt, imn_weight=0.0),
-                    init_from=so,
-                    evals=(Eval("target", pair.target, calibration="auto"),),
-                    tags=("table4", "M6-e2e", seed),
+            # M6 with one change each, and M5: the paper's IMN, trained end to end only (no
+            # regression of its own; its M3 would equal M2: without an adaptation loss nothing
+            # reaches IMN); the target forward run without gradient (target_backward = false: a
+            # cheaper step, the adaptation losses moving the network through the source features
+            # only; its PQ is what the saving costs); random sampling instead of IAS (M5).
+            for kind, tag, change in (
+                ("ablation-M6-imn-e2e", "M6-e2e", {"imn_weight": 0.0}),
+                ("ablation-M6-nograd", "M6-nograd", {"target_backward": False}),
+                ("ablation-M5", "M5", {"ias": False}),
+            ):
+                runs.append(
+                    Run(
+                        f"{pair.name}/{kind}/s{seed}",
+                        "adaptlps",
+                        settings(pair, seed, cfg.adapt_steps, **cfg.adapt, **change),
+                        init_from=so,
+                        evals=(Eval("target", pair.target, calibration="auto"),),
+                        tags=("table4", tag, seed),
+                    )
                 )
-            )
-            # M6 with the target forward run without gradient (target_backward = false): a
-            # cheaper step, the adaptation losses moving the network through the source
-            # features only; its PQ is what the saving costs.
-            runs.append(
-                Run(
-                    f"{pair.name}/ablation-M6-nograd/s{seed}",
-                    "adaptlps",
-                    settings(pair, seed, cfg.adapt_steps, **cfg.adapt, target_backward=False),
-                    init_from=so,
-                    evals=(Eval("target", pair.target, calibration="auto"),),
-                    tags=("table4", "M6-nograd", seed),
-                )
-            )
-            runs.append(
-                Run(
-                    f"{pair.name}/ablation-M5/s{seed}",
-                    "adaptlps",
-                    settings(pair, seed, cfg.adapt_steps, **cfg.adapt, ias=False),
-                    init_from=so,
-                    evals=(Eval("target", pair.target, calibration="auto"),),
-                    tags=("table4", "M5", seed),
-                )
-            )
     # Table III: the semantic-only variant in the 13-class space.
     if cfg.semantic_pair is not None:
         pair = cfg.semantic_pair
