@@ -18,7 +18,7 @@ import torch
 from tqdm import tqdm
 
 from adaptlps.shared.errors import AdaptLPSError, ConfigError, DataError
-from adaptlps.shared.jsonio import to_jsonable
+from adaptlps.shared.jsonio import to_jsonable, write_json
 from adaptlps.shared.labels import LabelSpace
 from adaptlps.shared.store import git_sha
 from adaptlps.train import distributed as dist
@@ -295,8 +295,9 @@ def train(
         result.learning = learning_report(cfg.method, history, initial, model.state_dict())
     if rank == 0 and (step == total_steps or stopped_early):
         # The commit that trained it, so that a report can say which code made its numbers.
+        # Written whole or not at all: the benchmark takes a run with a result.json as done.
         record = {**to_jsonable(result.__dict__, strict=True), "git_sha": git_sha()}
-        (out_dir / "result.json").write_text(json.dumps(record, indent=2))
+        write_json(out_dir / "result.json", record)
     dist.close(own_group)
     return result
 
