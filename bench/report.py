@@ -20,6 +20,7 @@ import numpy as np
 from adaptlps.bench import figures, tables
 from adaptlps.bench.plan import BASELINES, COMPARED, Plan
 from adaptlps.shared.errors import DataError
+from adaptlps.shared.jsonio import write_json
 from adaptlps.shared.labels import CHALLENGE16
 
 __all__ = ["write_report"]
@@ -397,8 +398,7 @@ def _figures(plan: Plan, runs_dir: Path, shards_dir: Path, fig_dir: Path, lookup
         )
         out.append(f"![qualitative {pair.name}]({path.parent.name}/{path.name})")
         drawn[path.name] = stamps
-        drawn_path.parent.mkdir(parents=True, exist_ok=True)
-        drawn_path.write_text(json.dumps(drawn, indent=2, sort_keys=True) + "\n")
+        write_json(drawn_path, drawn)
     main = plan.config.main_pair.name
     methods = {m: tables.METHOD_NAMES[m] for m in COMPARED}
     results = {}
