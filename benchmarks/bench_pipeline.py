@@ -15,6 +15,12 @@
         pose stage took 24.6 and 26.5 in a run whose unchanged stages ran 1.5x slower (the
         machine's speed drifts); no end-to-end figure of it is comparable.
 
+        Measured on another 2-core machine (AVX-512, nothing else running; 2d3eb17): 8.77
+        virtual scans/s, 203 CPU-ms a virtual scan (peak of all processes 2.15 GB); per stage,
+        CPU-ms a scan: pose 11.1 (source) and 9.7 (target), map 41.8, mesh 24.0, raycast 44.6
+        (Embree's cast about 13 of it: 2.4-2.7 M rays/s on one thread), intensity 16.1,
+        shards 11.0.
+
     python benchmarks/bench_pipeline.py throughput --frames 4500 --skip-stage-cpu
         The same end to end on a KITTI-00-length sequence of the synthetic world: the peak of
         all processes at once is what a 2-worker ``virtual-scans`` needs (target <= 12 GB).
