@@ -96,9 +96,17 @@ class Runner:
             from adaptlps.preprocess.config import load_config
 
             shards = load_config(plan.config.config_path).run.shards_dir
-        self.shards = str(shards)
+        self.shards = self._arg(Path(shards))
 
     # -- bookkeeping --
+
+    def _arg(self, path: Path) -> str:
+        # A path for the commands, which run from root: relative to it where it lies inside, so
+        # that what they record (result.json, evaluations, checkpoints) names no machine's paths.
+        try:
+            return str(Path(path).resolve().relative_to(self.root.resolve()))
+        except ValueError:
+            return str(path)
 
     def _say(self, message: str) -> None:
         self.log(f"[{time.perf_counter() - self.t0:7.0f} s] {message}")
@@ -218,7 +226,11 @@ class Runner:
             # Trained on another machine, which left before evaluating it: its checkpoint did
             # not travel (.gitignore), so train it again.
             shutil.rmtree(out)
-        args = [str(self.bin / "adaptlps-train"), self.shards, *train_args(run, self.runs_dir)]
+        args = [
+            str(self.bin / "adaptlps-train"),
+            self.shards,
+            *train_args(run, Path(self._arg(self.runs_dir))),
+        ]
         if (out / "last.pt").exists():
             args.append("--resume")
         elif out.exists():
@@ -254,7 +266,7 @@ class Runner:
                 continue
             args = [
                 str(self.bin / "adaptlps-eval"),
-                str(out / "best.pt"),
+                self._arg(out / "best.pt"),
                 self.shards,
                 "--json",
                 str(path),
@@ -300,7 +312,7 @@ class Runner:
             self._say(f"calibration {calibration} on {adapt.name}")
             args = [
                 str(self.bin / "adaptlps-eval"),
-                str(self.runs_dir / adapt.name / "best.pt"),
+                self._arg(self.runs_dir / adapt.name / "best.pt"),
                 self.shards,
                 "--json",
                 str(path),
@@ -347,7 +359,7 @@ class Runner:
                 "--runs",
                 *methods,
                 "--init",
-                str(init),
+                self._arg(init),
                 "--steps",
                 "8",
                 "--json",

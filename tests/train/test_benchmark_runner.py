@@ -264,3 +264,15 @@ def test_a_run_trained_elsewhere_but_not_evaluated_is_trained_again(tmp_path, wr
         (out / f"eval-{ev.name}.json").write_text("{}")
     runner.train(run)  # evaluated too: nothing left to do
     assert len(commands) == 1
+
+
+def test_the_commands_name_paths_inside_the_root_relative_to_it(tmp_path, write_store):
+    # What they record (result.json, evaluations, checkpoints) is committed: no machine's paths.
+    plan, shards = _tiny_plan(tmp_path, write_store)
+    runner = Runner(plan, tmp_path, log=lambda _: None, shards=shards)
+    commands = []
+    runner._command = lambda args, log: commands.append(args) or 1.0
+    runner.train(plan.run("synth/gca/s0"))
+    (args,) = commands
+    assert not any(str(tmp_path) in a for a in args[1:])
+    assert "out_dir=runs/synth/gca/s0" in args and "shards" in args
