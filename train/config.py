@@ -136,9 +136,10 @@ class TrainConfig:
     gca_samples: int = 2048  # feature samples per domain for the correlation matrices
     gca_floor: float = 1e-4  # eigenvalue floor of the log-Euclidean distance
     entropy_weight: float = 0.1
-    udabp_weight: float = 0.1
+    udabp_weight: float = 1.0  # DANN's: the domain loss at full weight behind the reversal
     udabp_warmup: bool = True
     udabp_hidden: int = 64  # width of the domain classifier
+    udabp_lr_scale: float = 10.0  # the domain classifier's learning rate = this x the run's
     semantic_only: bool = False  # train and evaluate the semantic head only (sem13 comparison)
     # --- data ---
     # Which datasets' stores to use when the shards folder holds several ("" = the only one):
@@ -233,8 +234,9 @@ class TrainConfig:
         _check_choice("ot_reg_type", self.ot_reg_type, OT_REG_TYPES)
         _check_choice("offsets", self.offsets, OFFSETS)
         _check_choice("center_loss", self.center_loss, CENTER_LOSSES)
-        if self.imn_lr_scale <= 0:
-            raise ConfigError(f"imn_lr_scale must be positive, got {self.imn_lr_scale}")
+        for name in ("imn_lr_scale", "udabp_lr_scale"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
         _check_choice("label_space", self.label_space, tuple(LABEL_SPACES))
         if not set(self.ot_scales) <= {4, 8, 16, 32} or not self.ot_scales:
             raise ConfigError(

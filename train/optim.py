@@ -31,21 +31,28 @@ def lr_at(cfg: TrainConfig, step: int, total_steps: int, steps_per_epoch: int) -
 
 
 def param_groups(cfg: TrainConfig, model: torch.nn.Module, adapter) -> list[dict]:
-    """The parameter groups of a run, each with its ``lr_scale``: the model and adapter, and IMN.
+    """The parameter groups of a run, each with its ``lr_scale``: the model and adapter, IMN, and
+    UDABP's domain classifier.
 
     IMN starts as the identity and must learn a large shift (nuScenes' intensities are about a
-    quarter of KITTI's), so it gets its own learning rate (``imn_lr_scale``); everything else
-    the run's.
+    quarter of KITTI's), so it gets its own learning rate (``imn_lr_scale``). UDABP's domain
+    classifier starts from random weights in a run that fine-tunes a trained network; at the
+    network's rate it stays near chance (0.60 after 200 steps), so the reversed gradient has
+    nothing to push against; it gets ``udabp_lr_scale`` (the usual 10x of a new layer).
+    Everything else the run's.
     """
-    imn = getattr(adapter, "imn", None) if adapter is not None else None
-    imn_params = list(imn.parameters()) if imn is not None else []
-    own = {id(p) for p in imn_params}
+    special = []
+    if adapter is not None:
+        imn = getattr(adapter, "imn", None)
+        heads = getattr(adapter, "domain_heads", None)
+        special = [(imn, cfg.imn_lr_scale), (heads, cfg.udabp_lr_scale)]
+    special = [(list(m.parameters()), scale) for m, scale in special if m is not None]
+    own = {id(p) for params, _ in special for p in params}
     rest = list(model.parameters())
     if adapter is not None:
         rest += [p for p in adapter.parameters() if id(p) not in own]
     groups = [{"params": rest, "lr_scale": 1.0}]
-    if imn_params:
-        groups.append({"params": imn_params, "lr_scale": cfg.imn_lr_scale})
+    groups += [{"params": params, "lr_scale": scale} for params, scale in special if params]
     return groups
 
 

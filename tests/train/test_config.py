@@ -9,7 +9,8 @@ def test_defaults_hold_the_fields_the_adaptation_code_reads():
     assert cfg.method == "source-only" and cfg.imn and cfg.ms_fsot and cfg.ias and cfg.pdc_lite
     assert cfg.ot_scales == (4, 8, 16, 32) and cfg.ot_scale_weights == (1.0, 1.0, 1.0, 1.0)
     assert (cfg.ot_weight, cfg.ot_reg, cfg.ot_reg_m, cfg.ias_samples) == (0.1, 0.1, 1.0, 64)
-    assert (cfg.gca_weight, cfg.entropy_weight, cfg.udabp_weight) == (1.0, 0.1, 0.1)
+    assert (cfg.gca_weight, cfg.entropy_weight, cfg.udabp_weight) == (1.0, 0.1, 1.0)
+    assert cfg.udabp_lr_scale == 10.0
     assert cfg.udabp_warmup and cfg.ias_curriculum and cfg.pose_corrected and not cfg.semantic_only
     assert cfg.label_space == "challenge16" and cfg.crop_width == 768 and cfg.patience == 5
     assert cfg.base_lr == 0.07 and TrainConfig(optimizer="adam").base_lr == 1e-4

@@ -433,3 +433,17 @@ def test_the_offset_head_beats_the_zero_predictor_on_unseen_scans(
     err = ((offset - val["offset"]).abs().sum(1, keepdim=True)[on]).mean()
     zero = (val["offset"].abs().sum(1, keepdim=True)[on]).mean()
     assert err < 0.5 * zero, f"offset error {err:.3f} m against {zero:.3f} m for zero"
+
+
+def test_udabp_domain_classifier_gets_its_own_learning_rate():
+    from adaptlps.train.adapt import build_adapter
+
+    cfg = TrainConfig(method="udabp", model=TINY, imn=False, udabp_lr_scale=5.0)
+    model = PanopticNet(TINY, CHALLENGE16.num_classes)
+    adapter = build_adapter(cfg, model)
+    groups = param_groups(cfg, model, adapter)
+    assert [g["lr_scale"] for g in groups] == [1.0, 5.0]
+    heads = {id(p) for p in adapter.domain_heads.parameters()}
+    assert heads and {id(p) for p in groups[1]["params"]} == heads
+    every = [id(p) for g in groups for p in g["params"]]
+    assert len(every) == len(set(every)) == len(list(model.parameters())) + len(heads)
