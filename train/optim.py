@@ -31,8 +31,7 @@ def lr_at(cfg: TrainConfig, step: int, total_steps: int, steps_per_epoch: int) -
 
 
 def param_groups(cfg: TrainConfig, model: torch.nn.Module, adapter) -> list[dict]:
-    """The parameter groups of a run, each with its ``lr_scale``: the model and adapter, IMN, and
-    UDABP's domain classifier.
+    """The parameter groups of a run, each with its ``lr_scale``: model and adapter, IMN, UDABP.
 
     IMN starts as the identity and must learn a large shift (nuScenes' intensities are about a
     quarter of KITTI's), so it gets its own learning rate (``imn_lr_scale``). UDABP's domain
