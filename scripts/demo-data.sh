@@ -32,9 +32,9 @@ gen() {  # name style sensor format sequences frames seed
 
 start=$(date +%s)
 # The last sequence of each is its validation split (pipelines.toml: val = "last"); the others
-# train: 200 kitti scans (4 x 50 frames, 200 m of road), 200 nuscenes keyframes, 120 pandaset
-# scans. With one training sequence of each (50 / 80 / 30 scans), kitti in-domain PQ was 36.4
-# where four gave 39.1 (PQ_th 16.6 -> 19.8), at the same 1,600 training steps.
+# train: 200 kitti scans (4 worlds x 50 frames, 29-40 m of road each), 200 nuscenes keyframes,
+# 120 pandaset scans. Kitti in-domain, validated on two held-out sequences after 1,600 steps:
+# PQ 36.4 from one training sequence, 39.1 from four (PQ_th 16.6 -> 19.8).
 # Two generators at a time on two cores; `wait PID` propagates a failure.
 gen kitti suburban hdl64 semantickitti 5 50 1 & k=$!
 gen nuscenes urban hdl32 nuscenes 6 40 2 & n=$!

@@ -20,8 +20,9 @@ Methods (paper III-A.3, III-B; DESIGN.md section 7):
   reversal layer (Ganin and Lempitsky 2015), with the DANN schedule lambda = 2/(1+exp(-10 p)) - 1
   when ``udabp_warmup``; the classifier, new in a fine-tuning run, learns at ``udabp_lr_scale``
   times the run's rate, and its loss has DANN's full weight. Over 200 kitti -> nuscenes steps
-  its accuracy rises to 0.63 by step 40 and is driven back to 0.57-0.58 (loss 2.73-2.75, chance
-  4 ln 2 = 2.77); at the run's rate and weight 0.1 it crept to 0.61 and stayed there.
+  its accuracy rose to 0.63 by step 40 and was driven back to 0.57-0.61 over steps 100-200
+  (0.577 at the end, loss 2.73; chance 4 ln 2 = 2.77); at the run's rate and weight 0.1 it
+  crept to 0.61 and stayed there.
 
 IMN is available to every adapting method. Besides the end-to-end gradient it gets through the
 alignment losses, it is trained to regress the monotone 1-D optimal transport map of the target

@@ -36,23 +36,23 @@ def param_groups(cfg: TrainConfig, model: torch.nn.Module, adapter) -> list[dict
     IMN starts as the identity and must learn a large shift (nuScenes' intensities are about a
     quarter of KITTI's), so it gets its own learning rate (``imn_lr_scale``). UDABP's domain
     classifier starts from random weights in a run that fine-tunes a trained network; at the
-    network's rate it stays near chance (0.60 after 200 steps), so the reversed gradient has
-    nothing to push against; it gets ``udabp_lr_scale`` (the usual 10x of a new layer).
-    Everything else the run's.
+    network's rate it crept to 0.61 accuracy in 200 steps, so the reversed gradient had little to
+    push against; it gets ``udabp_lr_scale`` (the usual 10x of a new layer). Everything else
+    the run's.
     """
-    special = []
-    if adapter is not None:
-        imn = getattr(adapter, "imn", None)
-        heads = getattr(adapter, "domain_heads", None)
-        special = [(imn, cfg.imn_lr_scale), (heads, cfg.udabp_lr_scale)]
-    special = [(list(m.parameters()), scale) for m, scale in special if m is not None]
-    own = {id(p) for params, _ in special for p in params}
+    own_rate = [  # the adapter's modules with a learning rate of their own
+        {"params": list(module.parameters()), "lr_scale": scale}
+        for module, scale in (
+            (getattr(adapter, "imn", None), cfg.imn_lr_scale),
+            (getattr(adapter, "domain_heads", None), cfg.udabp_lr_scale),
+        )
+        if module is not None
+    ]
+    own = {id(p) for group in own_rate for p in group["params"]}
     rest = list(model.parameters())
     if adapter is not None:
         rest += [p for p in adapter.parameters() if id(p) not in own]
-    groups = [{"params": rest, "lr_scale": 1.0}]
-    groups += [{"params": params, "lr_scale": scale} for params, scale in special if params]
-    return groups
+    return [{"params": rest, "lr_scale": 1.0}, *(g for g in own_rate if g["params"])]
 
 
 def make_optimizer(cfg: TrainConfig, groups: list[dict]) -> torch.optim.Optimizer:
