@@ -7,7 +7,7 @@ Problems like MS-FSOT's: n source and n target feature vectors in d = 128 dimens
 For each n it prints POT (numpy float64, its defaults: stopThr=1e-6, numItermax=1000) and ours
 in float32 (the CPU's default fused backend with all torch threads and with one thread, and the
 torch backend, the GPU's, on the CPU) and in float64; default tolerances; each the best of
---repeat runs after one untimed call, with the max relative plan difference to POT's converged
+--repeat runs after three untimed calls, with the max relative plan difference to POT's converged
 plan (float64, stopThr=1e-12), i.e. max|P - P_ref| / max|P_ref|. The machine's load average is
 printed too: on a shared 2-core machine other jobs make multi-threaded torch much slower (thread
 barriers wait for time slices), while numpy's element-wise work is single-threaded. Finally it
@@ -40,11 +40,13 @@ def problem(n: int, d: int, seed: int) -> np.ndarray:
     return np.maximum(cost, 0.0) / cost.mean()
 
 
-def best_time(fn, repeat: int, sync=lambda: None):
-    # One untimed call first: the steady state of repeated solves (as in training), not the first
-    # solve after another library's (measured: ours at n = 1024 took 10-15 ms in the first three
-    # calls after a POT solve, 5.5-6 ms from then on; the first call also loads numba's cache).
-    fn()
+def best_time(fn, repeat: int, sync=lambda: None, warmup: int = 3):
+    # Untimed calls first: the steady state of repeated solves (as in training), not the first
+    # solves after another library's (measured: ours at n = 1024 took 9.6-9.9 ms in the first
+    # two calls after a POT solve, 6.3-7 ms from the third on; the first call also loads numba's
+    # cache). Every solver gets the same warm-up.
+    for _ in range(warmup):
+        fn()
     sync()
     times, out = [], None
     for _ in range(repeat):
@@ -66,7 +68,7 @@ def main() -> None:
     parser.add_argument("--d", type=int, default=128)
     parser.add_argument("--reg", type=float, nargs="+", default=[0.05, 0.01])
     parser.add_argument("--reg-m", type=float, default=1.0)
-    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
     device = torch.device(args.device)

@@ -439,6 +439,11 @@ def test_the_c_transforms_are_the_row_and_column_minima(m, padded):
     f_ref = np.where(row_ok, np.where(col_ok[:, None, :], C, big).min(2), 0.0)
     g_ref = np.where(row_ok[:, :, None], C - f_ref[:, :, None], np.inf).min(1)
     assert np.array_equal(f, f_ref) and np.array_equal(g, g_ref)
+    # Rows in two chunks (as two threads take them), the first ending inside a block of rows.
+    f2, g_a, g_b = np.zeros_like(f), np.full_like(g, np.inf), np.full_like(g, np.inf)
+    assert ot_cpu.c_transforms(C, row_ok, col_ok, padded, f2, g_a, 0, 5)
+    assert ot_cpu.c_transforms(C, row_ok, col_ok, padded, f2, g_b, 5, n)
+    assert np.array_equal(f2, f_ref) and np.array_equal(np.minimum(g_a, g_b), g_ref)
 
 
 def test_the_compiled_kernel_build_is_exp_within_2_ulp_and_zero_on_padding():
