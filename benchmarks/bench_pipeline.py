@@ -21,6 +21,16 @@
         (Embree's cast about 13 of it: 2.4-2.7 M rays/s on one thread), intensity 16.1,
         shards 11.0.
 
+        Measured on a third 2-core machine (AMD EPYC, the training benchmark stopped for the
+        run; b291432): 6.72 virtual scans/s, 256 CPU-ms a virtual scan (peak of all processes
+        2.16 GB); per stage, CPU-ms a scan: pose 19.0 (source) and 11.7 (target), map 39.4,
+        mesh 28.3, raycast 52.3, intensity 18.8, shards 11.3 (169 in all), so a third of the
+        end-to-end cost lies outside the stage functions: each process's imports take 1.7
+        CPU-s (open3d alone 0.73, its plotly visualisation 0.29), which 200 scans amortise to
+        about 25 ms a scan over three processes; the rest (the source and target shards, which
+        the per-stage list leaves out, the planning, two processes sharing the caches) is not
+        broken down here.
+
     python benchmarks/bench_pipeline.py throughput --frames 4500 --skip-stage-cpu
         The same end to end on a KITTI-00-length sequence of the synthetic world: the peak of
         all processes at once is what a 2-worker ``virtual-scans`` needs (target <= 12 GB).
