@@ -43,7 +43,7 @@ def problem(n: int, d: int, seed: int) -> np.ndarray:
 def best_time(fn, repeat: int, sync=lambda: None, warmup: int = 3):
     # Untimed calls first: the steady state of repeated solves (as in training), not the first
     # solves after another library's (measured: ours at n = 1024 took 9.6-9.9 ms in the first
-    # two calls after a POT solve, 6.3-7 ms from the third on; the first call also loads numba's
+    # one or two calls after a POT solve, 6.3-7 ms after them; the first call also loads numba's
     # cache). Every solver gets the same warm-up.
     for _ in range(warmup):
         fn()

@@ -244,7 +244,7 @@ def c_transforms(C, row_ok, col_ok, padded, f, g, r0, r1):
     Rows go in blocks of ``_BLOCK`` (as in :func:`sweep`): the block's minima, then one pass
     that lowers each column by the block's four differences, so the column minima are read and
     written once per block instead of once per row (measured, one thread, 1024 x 1024: 1.0 ->
-    0.55 ms; the minima are exact, so the numbers are the same).
+    0.55-0.66 ms; the minima are exact, so the numbers are the same).
     """
     S, _, m = C.shape
     big = np.finfo(C.dtype).max
@@ -252,9 +252,7 @@ def c_transforms(C, row_ok, col_ok, padded, f, g, r0, r1):
     lanes = np.empty(_LANES, C.dtype)
     lows = np.empty(_BLOCK, C.dtype)
     for s in range(S):
-        # A local copy: LLVM then knows the column minima do not alias the cost and vectorises
-        # the block's pass (0.51 ms against 0.17 at 1024 x 1024).
-        gs = g[s].copy()
+        gs = g[s]
         for i0 in range(r0, r1, _BLOCK):
             nb = min(_BLOCK, r1 - i0)
             whole = nb == _BLOCK
@@ -287,7 +285,6 @@ def c_transforms(C, row_ok, col_ok, padded, f, g, r0, r1):
                     for j in range(m):
                         x = row[j] - low
                         gs[j] = x if x < gs[j] else gs[j]
-        g[s, :] = gs
     return nonfinite == 0.0
 
 
