@@ -86,7 +86,7 @@ def report_cmd(config: str, quick: bool, no_figures: bool) -> None:
     try:
         plan = _plan(config, quick)
         shards = load_config(config).run.shards_dir
-        path = write_report(plan, shards, with_figures=not no_figures)
+        path = write_report(plan, shards, with_figures=not no_figures, command="report")
     except AdaptLPSError as err:
         raise click.ClickException(str(err)) from None
     click.echo(f"wrote {path}")

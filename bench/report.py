@@ -438,8 +438,13 @@ def _figures(plan: Plan, runs_dir: Path, shards_dir: Path, fig_dir: Path, lookup
     return out
 
 
-def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) -> Path:
+def write_report(
+    plan: Plan, shards_dir: str | Path, with_figures: bool = True, command: str = "run"
+) -> Path:
     """Write the report (and its figures beside it) from what the run left under runs_dir.
+
+    ``command`` names the ``adaptlps-benchmark`` command that writes it (``run``, or ``report``
+    for a rewrite from what a possibly partial run left), as the report's header says.
 
     Returns:
         The report's path.
@@ -457,17 +462,23 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
     sessions = int(timings.get("benchmark", {}).get("sessions", 1))
     resumed = f"; run in {sessions} sessions (resumed)" if sessions > 1 else ""
     train = dict(cfg.train)
+    missing = [r.name for r in plan.runs if not (runs_dir / r.name / "result.json").exists()]
+    quick = " --quick" if cfg.quick else ""
+    how = (
+        f"`adaptlps-benchmark run{quick}` (`make benchmark{'-quick' if cfg.quick else ''}`)"
+        if command == "run"
+        else f"`adaptlps-benchmark {command}{quick}` from what the runs left"
+    )
     L = [
         f"# AdaptLPS benchmark on synthetic domain pairs{' (quick)' if cfg.quick else ''}",
         "",
-        f"Written {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')} by "
-        f"`adaptlps-benchmark run{' --quick' if cfg.quick else ''}` (`make benchmark"
-        f"{'-quick' if cfg.quick else ''}`). Every number below was read from the files this run "
-        f"wrote under `{runs_dir.name}/`.",
+        f"Written {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')} by {how}. Every "
+        f"number below was read from the files the runs wrote under `{runs_dir.name}/`.",
         "",
         f"- **Machine:** {_machine()}.",
         f"- **Run time:** {total / 60:.1f} min, the sum of its steps (data, preprocessing, "
-        f"{len(plan.runs)} training runs and their evaluations, measurements){resumed}.",
+        f"{len(plan.runs) - len(missing)} of {len(plan.runs)} training runs and their "
+        f"evaluations, measurements){resumed}.",
         f"- **Seeds:** {list(cfg.seeds)} on {cfg.main_pair.name}; seed {cfg.seeds[0]} elsewhere.",
         f"- **Scale:** {cfg.source_steps} steps for models trained from scratch, "
         f"{cfg.adapt_steps} steps of fine-tuning for the adapting methods (from the source-only "
@@ -502,7 +513,6 @@ def write_report(plan: Plan, shards_dir: str | Path, with_figures: bool = True) 
             "</details>",
         ]
     L += ["", "## Verdict", "", *_verdict(plan, lookup)]
-    missing = [r.name for r in plan.runs if not (runs_dir / r.name / "result.json").exists()]
     if missing:
         L += [
             "",

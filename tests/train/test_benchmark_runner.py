@@ -67,6 +67,9 @@ def test_source_only_adaptlps_and_oracle_runs_make_table_2(tmp_path, write_store
         f"eval/{r.name}/{e.name}" for r in runs for e in r.evals
     }
     report = write_report(plan, shards, with_figures=False).read_text()
+    # A partial run's header counts the runs that finished, not the plan's.
+    assert f"3 of {len(plan.runs)} training runs" in report
+    assert "by `adaptlps-benchmark run`" in report
     table2 = report.split("## Table II")[1].split("\n## ")[0]
     code = next(line for line in report.splitlines() if line.startswith("- **Code:**"))
     assert "shard stores were written at" in code  # the commits that wrote them, from attrs
@@ -143,8 +146,9 @@ def test_a_resumed_run_keeps_the_timings_of_steps_it_found_done(tmp_path, write_
     assert rerun.timings["preprocess/synth"]["seconds"] == 12.0
     rerun._timed("preprocess/synth", 9.0, computed={"raycast": 4})  # recomputed: measured again
     assert rerun.timings["preprocess/synth"]["seconds"] == 9.0
-    report = write_report(plan, shards, with_figures=False).read_text()
+    report = write_report(plan, shards, with_figures=False, command="report").read_text()
     assert "**Run time:** 0.7 min, the sum of its steps" in report  # 9 s + 30 s
+    assert "by `adaptlps-benchmark report` from what the runs left" in report
 
 
 def test_input_statistics_of_a_store(tmp_path, write_store):
