@@ -119,6 +119,7 @@ def _pdc_lite_section(plan: Plan, lookup, shards_dir: Path) -> list[str]:
     # What PDC-Lite does per pair, beside how far the target's inputs sit from the virtual scans'
     # (the first batch norm sees exactly these channels).
     effect = tables.pdc_lite_effect(plan, lookup)
+    parts = _pdc_lite_parts(plan.config.runs_dir)
     rows = []
     for pair in plan.config.pairs:
         virtual = input_statistics(shards_dir / pair.name / "virtual-train.zarr")
@@ -181,11 +182,80 @@ def _pdc_lite_section(plan: Plan, lookup, shards_dir: Path) -> list[str]:
         f"PDC-Lite raises PQ for both models on: {_names(helps_both)}; it lowers AdaptLPS's "
         f"PQ on: {_names(hurts_ours)}. It is meant to remove a sensor gap in these statistics; "
         "here they differ by scene as well (the kitti-style world is suburban, the others "
-        "urban), and the cause of the drops is not isolated. PQ counts a segment only above "
-        "0.5 IoU, so a drop to 0 means no segment matched, not that nothing was recognised "
-        "(compare mIoU in Table II).",
+        "urban)"
+        + (
+            "; the last table of this section takes its change apart."
+            if parts
+            else ", and the cause of the drops is not isolated."
+        )
+        + " PQ counts a segment only above 0.5 IoU, so a drop to 0 means no segment matched, not "
+        "that nothing was recognised (compare mIoU in Table II).",
         "",
         control,
+        "",
+        *parts,
+    ]
+
+
+def _pdc_lite_parts(runs_dir: Path) -> list[str]:
+    # benchmarks/bench_pdc_lite.py's numbers (extra/pdc_lite.json): the first batch norm's mean
+    # and variance from PDC-Lite apart, and PDC-Lite without the target's far returns.
+    results = _read_json(runs_dir / "extra" / "pdc_lite.json")
+    if not results:
+        return []
+    keys = (
+        "none",
+        "pdc-lite",
+        "pdc-lite mean only",
+        "pdc-lite variance only",
+        "pdc-lite without far returns",
+    )
+    rows, var_down, far_up, far_down = [], [], [], []
+    ratios: dict[bool, list[float]] = {True: [], False: []}  # adapting model or not
+    for r in results:
+        name = Path(r["checkpoint"]).parent.as_posix().split(f"{runs_dir.name}/")[-1]
+        pq = {k: 100 * r["pq"][k]["PQ"] for k in keys}
+        v = r["variance_ratio"]
+        ratios["/adaptlps/" in f"/{name}/"].append(v["median"])
+        rows.append(
+            f"| `{name}` | {v['median']:.2f} [{v['min']:.2f}, {v['max']:.2f}] "
+            f"| {r['mean_shift_median']:.2f} | {100 * r['far_share_of_target_returns']:.1f}% | "
+            + " | ".join(f"{pq[k]:.1f}" for k in keys)
+            + " |"
+        )
+        if pq["pdc-lite variance only"] <= pq["none"] - 1.0:
+            var_down.append(f"`{name}`")
+        if pq["pdc-lite without far returns"] >= pq["pdc-lite"] + 1.0:
+            far_up.append(f"`{name}`")
+        elif pq["pdc-lite without far returns"] <= pq["pdc-lite"] - 1.0:
+            far_down.append(f"`{name}`")
+
+    def spread(x: list[float]) -> str:
+        return f"{min(x):.2f}-{max(x):.2f}" if x else "n/a"
+
+    quantile = 100 * results[0].get("far_quantile", 0.99)
+    return [
+        "PDC-Lite's change taken apart (`benchmarks/bench_pdc_lite.py`, first-seed models, "
+        "target validation PQ): the first batch norm's variance ratio PDC-Lite / training over "
+        "its channels (median [min, max]), its mean's shift (median, in training standard "
+        "deviations), the share of target returns farther than the training scans' "
+        f"{quantile:g}th range percentile (far returns: a static map aggregated from the "
+        "source does not reach them, so the virtual scans have none), then PQ with the first "
+        "batch norm's statistics from training, from PDC-Lite, its mean only, its variance "
+        "only, and from PDC-Lite computed without the far returns.",
+        "",
+        "| model | variance ratio | mean shift | far returns | none | PDC-Lite | mean only "
+        "| variance only | without far returns |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        *rows,
+        "",
+        "The first batch norm's variance ratio (median over channels) is "
+        f"{spread(ratios[True])} for the AdaptLPS models and {spread(ratios[False])} for the "
+        "others: where it is near 1, training on the target already gave that layer the "
+        "target's statistics and PDC-Lite has little left to change. PDC-Lite's variance "
+        f"alone lowers PQ by 1 or more below no calibration on: {_names(var_down)}. Leaving "
+        "the far returns out of the calibration raises PQ over PDC-Lite's by 1 or more on: "
+        f"{_names(far_up)}; lowers it by 1 or more on: {_names(far_down)}.",
         "",
     ]
 

@@ -323,6 +323,22 @@ class Runner:
             ]
             seconds = self._command(args, extra / f"calibration-{calibration}.log")
             self._timed(f"extra/calibration-{calibration}", seconds)
+        # PDC-Lite's mean and variance apart, on every pair's first-seed models.
+        pdc_json = extra / "pdc_lite.json"
+        seed = self.plan.config.seeds[0]
+        models = [
+            self.runs_dir / f"{pair.name}/{method}/s{seed}" / "best.pt"
+            for pair in self.plan.config.pairs
+            for method in ("source-only", "adaptlps")
+        ]
+        models = [self._arg(m) for m in models if m.exists()]
+        if not pdc_json.exists() and models:
+            self._say("PDC-Lite's mean and variance apart (benchmarks/bench_pdc_lite.py)")
+            tmp = extra / "pdc_lite.json.tmp"
+            args = [str(self.bin / "python"), "benchmarks/bench_pdc_lite.py", self.shards]
+            seconds = self._command([*args, *models, "--json", str(tmp)], extra / "pdc_lite.txt")
+            os.replace(tmp, pdc_json)
+            self._timed("extra/pdc_lite", seconds)
         ot_log = extra / "bench_ot.txt"
         if not ot_log.exists():
             self._say("OT solver against POT (benchmarks/bench_ot.py)")

@@ -1,3 +1,4 @@
+import json
 import math
 import re
 from pathlib import Path
@@ -206,3 +207,49 @@ def test_pdc_lite_control_is_planned_and_reported(full, tmp_path, monkeypatch):
     assert "| 35.0 -> 34.6 | 35.0 -> 34.6 |" in text
     assert "at most 0.4 points: the recalibration itself changes next to nothing" in text
     assert "more than the recalibration should" in section(0.03)
+
+
+def test_pdc_lite_taken_apart_from_its_benchmark(tmp_path):
+    from adaptlps.bench.report import _pdc_lite_parts
+
+    runs = tmp_path / "runs"
+    assert _pdc_lite_parts(runs) == []  # not measured: nothing said
+
+    def entry(name, ratio, none, pdc, mean_only, var_only, near):
+        pq = dict(
+            zip(
+                ("none", "pdc-lite", "pdc-lite mean only", "pdc-lite variance only",
+                 "pdc-lite without far returns"),
+                (none, pdc, mean_only, var_only, near),
+                strict=True,
+            )
+        )  # fmt: skip
+        return {
+            "checkpoint": f"reports/runs/{name}/best.pt",
+            "variance_ratio": {"median": ratio, "min": ratio / 2, "max": ratio * 2},
+            "mean_shift_median": 0.1,
+            "far_quantile": 0.99,
+            "far_cut": 3.5,
+            "far_share_of_target_returns": 0.035,
+            "pq": {k: {"PQ": v / 100} for k, v in pq.items()},
+        }
+
+    (runs / "extra").mkdir(parents=True)
+    (runs / "extra" / "pdc_lite.json").write_text(
+        json.dumps(
+            [
+                entry("a-to-b/source-only/s0", 1.76, 25.4, 11.1, 23.5, 11.8, 27.8),
+                entry("a-to-b/adaptlps/s0", 1.0, 26.1, 25.9, 25.8, 25.8, 17.8),
+            ]
+        )
+    )
+    text = "\n".join(_pdc_lite_parts(runs))
+    assert "| `a-to-b/source-only/s0` | 1.76 [0.88, 3.52] | 0.10 | 3.5% | 25.4 | 11.1 |" in text
+    assert "99th range percentile" in text
+    assert "is 1.00-1.00 for the AdaptLPS models and 1.76-1.76 for the others" in text
+    assert (
+        "variance alone lowers PQ by 1 or more below no calibration on: `a-to-b/source-only/s0`."
+        in text
+    )
+    assert "raises PQ over PDC-Lite's by 1 or more on: `a-to-b/source-only/s0`;" in text
+    assert "lowers it by 1 or more on: `a-to-b/adaptlps/s0`." in text

@@ -1,5 +1,6 @@
 """The benchmark's runner and report end to end on tiny synthetic shard stores."""
 
+import importlib.util
 import json
 import subprocess
 from pathlib import Path
@@ -79,6 +80,27 @@ def test_source_only_adaptlps_and_oracle_runs_make_table_2(tmp_path, write_store
     assert "n/a" not in metrics["AdaptLPS"] and "n/a" not in metrics["Target oracle"]
     assert rows["GCA"].count("n/a") >= 10  # not run
     assert (cfg.runs_dir / "synth/adaptlps/s0/eval-target-no-calibration.json").exists()
+
+    # benchmarks/bench_pdc_lite.py evaluates as the runs' own evaluations do: its first two
+    # columns are their numbers.
+    spec = importlib.util.spec_from_file_location(
+        "bench_pdc_lite", Path(__file__).parents[2] / "benchmarks" / "bench_pdc_lite.py"
+    )
+    bench_pdc_lite = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_pdc_lite)
+    adapt = cfg.runs_dir / "synth/adaptlps/s0"
+    parts = bench_pdc_lite.analyse(str(adapt / "best.pt"), str(shards), 0.99)
+    for column, ev in (("none", "target-no-calibration"), ("pdc-lite", "target")):
+        recorded = json.loads((adapt / f"eval-{ev}.json").read_text())["metrics"]
+        assert parts["pq"][column]["PQ"] == pytest.approx(recorded["PQ"]), column
+    assert set(parts["pq"]) == {
+        "none",
+        "pdc-lite",
+        "pdc-lite mean only",
+        "pdc-lite variance only",
+        "pdc-lite without far returns",
+    }
+    assert 0.0 < parts["far_share_of_target_returns"] < 1.0 and parts["variance_ratio"]["min"] > 0
 
 
 @pytest.mark.slow
