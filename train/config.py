@@ -132,6 +132,9 @@ class TrainConfig:
     # both domains' features (as the paper's); false, the target forward runs without gradient
     # (a cheaper step: no target backward) and they move it through the source features only.
     target_backward: bool = True
+    # Target scans per step: 0 takes batch_size of them, one per source scan (the paper's); fewer
+    # make the step cheaper (the target forward, backward and OT samples shrink with them).
+    target_batch_size: int = 0
     gca_weight: float = 1.0
     gca_samples: int = 2048  # feature samples per domain for the correlation matrices
     gca_floor: float = 1e-4  # eigenvalue floor of the log-Euclidean distance
@@ -257,6 +260,11 @@ class TrainConfig:
         ):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 <= self.target_batch_size <= self.batch_size:
+            raise ConfigError(
+                f"target_batch_size must be in 0..batch_size ({self.batch_size}; 0 = batch_size), "
+                f"got {self.target_batch_size}"
+            )
         if self.nms_kernel < 1 or self.nms_kernel % 2 == 0:
             raise ConfigError(f"nms_kernel must be odd and positive, got {self.nms_kernel}")
         if self.center_sigma_scale < 0:

@@ -662,6 +662,8 @@ class RunSampler(torch.utils.data.Sampler):
     ``(s * world + r) * batch_size + j``. Epoch ``e`` visits the training scans in a permutation
     seeded by ``(seed, e)`` (dropping the remainder); target scans cycle through their own seeded
     permutations, independent of epochs. Like ``DistributedSampler``, ranks see disjoint scans.
+    With ``target_batch_size`` k < batch_size only a step's first k slots take a target scan
+    (the others say -1), the target scans still read one after the other.
     """
 
     def __init__(
@@ -675,9 +677,11 @@ class RunSampler(torch.utils.data.Sampler):
         start_step: int = 0,
         rank: int = 0,
         world: int = 1,
+        target_batch_size: int = 0,
     ):
         self.n_train, self.n_target, self.seed = n_train, n_target, seed
         self.batch_size, self.steps_per_epoch = batch_size, steps_per_epoch
+        self.target_batch_size = target_batch_size or batch_size
         self.total_steps, self.start_step = total_steps, start_step
         self.rank, self.world = rank, world
 
@@ -685,7 +689,7 @@ class RunSampler(torch.utils.data.Sampler):
         return max(self.total_steps - self.start_step, 0) * self.batch_size
 
     def __iter__(self) -> Iterator[tuple[int, int, int, int]]:
-        B, G = self.batch_size, self.batch_size * self.world
+        B, G, K = self.batch_size, self.batch_size * self.world, self.target_batch_size
         perms: dict[tuple[int, int], np.ndarray] = {}
 
         def perm(kind: int, cycle: int, n: int) -> np.ndarray:
@@ -704,8 +708,8 @@ class RunSampler(torch.utils.data.Sampler):
                 position = step * G + self.rank * B + j
                 index = int(perm(1, epoch, self.n_train)[slot % self.n_train])
                 target = -1
-                if self.n_target:
-                    cycle, k = divmod(position, self.n_target)
+                if self.n_target and j < K:
+                    cycle, k = divmod((step * self.world + self.rank) * K + j, self.n_target)
                     target = int(perm(2, cycle, self.n_target)[k])
                 yield index, target, self.seed, position
 
@@ -714,7 +718,7 @@ def collate(items: list[dict]) -> dict:
     """Stack samples into batches of tensors (per-point arrays stay lists)."""
     out = {}
     for side in items[0]:
-        samples = [item[side] for item in items]
+        samples = [item[side] for item in items if side in item]  # fewer target than source
         batch = {}
         for name in samples[0]:
             if name.startswith("point_"):
@@ -754,6 +758,7 @@ def train_loader(
         start_step,
         rank,
         world,
+        cfg.target_batch_size,
     )
     return _loader(
         PairedDataset(train, target), sampler, cfg.batch_size, cfg.workers, pin_memory=pin_memory

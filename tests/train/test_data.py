@@ -204,6 +204,12 @@ def test_sampler_is_deterministic_resumable_and_disjoint_across_ranks():
     r1 = keys(world=2, rank=1, steps_per_epoch=2, total_steps=2)
     assert not {k[0] for k in r0} & {k[0] for k in r1}
     assert len({k[3] for k in r0 + r1}) == 8  # distinct sample positions, so distinct augmentations
+    # One target scan a step: the first slot takes it, the target scans still in their order.
+    one = keys(target_batch_size=1)
+    assert [k[1] for k in one[1::2]] == [-1] * 12
+    assert [k[1] for k in one[::2]] == [k[1] for k in full[:12]]
+    assert [k[:1] + k[2:] for k in one] == [k[:1] + k[2:] for k in full]  # the source as before
+    assert keys(target_batch_size=2) == full
 
 
 def test_paired_items_and_collate(shards_dir):
@@ -220,6 +226,8 @@ def test_paired_items_and_collate(shards_dir):
     assert (
         src["offset"].shape == (2, 3, 32, 64) and src["semantic"].dtype.is_floating_point is False
     )
+    fewer = collate([ds[(0, 1, 5, 0)], ds[(2, -1, 5, 1)]])  # one target scan for two source
+    assert fewer["source"]["image"].shape[0] == 2 and fewer["target"]["image"].shape[0] == 1
     again = collate([ds[(0, 1, 5, 0)], ds[(2, 3, 5, 1)]])
     assert (again["target"]["image"] == batch["target"]["image"]).all()  # keys fix the augmentation
     # the target's intensity channel is shifted against the source (different calibration)

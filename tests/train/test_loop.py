@@ -1,4 +1,5 @@
 import json
+import math
 
 import numpy as np
 import pytest
@@ -342,6 +343,28 @@ def test_target_backward_switch(shards_dir, tmp_path, monkeypatch, backward):
     state = load_checkpoint(tmp_path / "run" / "last.pt")
     initial = torch.load(tmp_path / "run" / "initial.pt", weights_only=True)
     assert not _same(initial, state["model"])
+
+
+@pytest.mark.parametrize("method", ["adaptlps", "gca", "udabp"])
+def test_fewer_target_scans_than_source_scans_a_step(shards_dir, tmp_path, monkeypatch, method):
+    from adaptlps.train import adapt
+
+    seen = []
+    loss = adapt.Adapter.loss
+
+    def observed_loss(self, src_out, tgt_out, src_batch, tgt_batch, progress):
+        seen.append((src_batch["image"].shape[0], tgt_batch["image"].shape[0]))
+        seen.append((src_out["features"][4].shape[0], tgt_out["features"][4].shape[0]))
+        return loss(self, src_out, tgt_out, src_batch, tgt_batch, progress=progress)
+
+    monkeypatch.setattr(adapt.Adapter, "loss", observed_loss)
+    cfg = _cfg(tmp_path / "run", method=method, epochs=1, target_batch_size=1)
+    result = train(cfg, shards_dir)
+    assert seen == [(2, 1)] * 4  # two steps, each: the batches, the features
+    logged = result.history[-1]["train"]
+    assert all(math.isfinite(v) for v in logged.values())
+    with pytest.raises(ConfigError, match="target_batch_size"):
+        _cfg(tmp_path / "bad", method=method, target_batch_size=3)
 
 
 def test_init_from_starts_a_fresh_run_from_a_trained_model(full_run, shards_dir, tmp_path):
