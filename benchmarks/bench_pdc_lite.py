@@ -79,8 +79,9 @@ def analyse(path: str, shards_dir: str, quantile: float) -> dict:
         with_points=cfg.eval_on_points,
         targets=False,
     )
-    calibration = ShardSet(find_stores(cfg, shards_dir, "target", "train"), stats, space)
-    trained_on = ShardSet(select_stores(cfg, shards_dir).train, stats, space, targets=False)
+    images = {"targets": False, "labels": False}
+    calibration = ShardSet(find_stores(cfg, shards_dir, "target", "train"), stats, space, **images)
+    trained_on = ShardSet(select_stores(cfg, shards_dir).train, stats, space, **images)
     cut = float(np.quantile(_ranges(trained_on), quantile))
     near = copy.deepcopy(plain.model)
     batches = _PreparedBatches(calibration, plain.adapter, cfg, device)

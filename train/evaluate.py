@@ -289,7 +289,9 @@ def load_for_evaluation(
         raise ConfigError(f"calibration must be auto, none, pdc-lite or pdc, got {calibration!r}")
     cal = None
     if calibration != "none":
-        cal = ShardSet(find_stores(cfg, shards_dir, role, "train"), stats, space, targets=False)
+        # The calibration scans' images only: their labels are never read.
+        stores = find_stores(cfg, shards_dir, role, "train")
+        cal = ShardSet(stores, stats, space, targets=False, labels=False)
     mode = "first" if calibration == "pdc-lite" else "all"
     if role == "target":  # the run's target statistics and IMN apply to target scans only
         model = target_model(model, adapter, cal, cfg, device, mode)

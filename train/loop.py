@@ -374,7 +374,7 @@ def _run_data(cfg: TrainConfig, shards_dir, world: int, stats_dict: dict | None)
     if cfg.calibrates and "target_val" in val_sets:
         if not stores.target_train:
             raise DataError(shards_dir, "PDC-Lite recalibrates on target/train scans: none found")
-        calibration_set = ShardSet(stores.target_train, stats, space, targets=False)
+        calibration_set = ShardSet(stores.target_train, stats, space, labels=False)
     split = cfg.selection[0]
     if split not in val_sets:
         raise DataError(

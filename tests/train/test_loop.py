@@ -367,6 +367,45 @@ def test_fewer_target_scans_than_source_scans_a_step(shards_dir, tmp_path, monke
         _cfg(tmp_path / "bad", method=method, target_batch_size=3)
 
 
+@pytest.mark.parametrize("where", ["evaluation", "training"])
+def test_pdc_lite_calibrates_on_target_images_never_their_labels(
+    full_run, shards_dir, tmp_path, monkeypatch, where
+):
+    import adaptlps.train.data as data_module
+
+    read, real_group = [], data_module._group
+
+    class Array:  # an array of a store that records each read of its values
+        def __init__(self, array, path, name):
+            self.array, self.where, self.nbytes = array, (path, name), array.nbytes
+
+        def __getitem__(self, index):
+            read.append(self.where)
+            return self.array[index]
+
+    class Recording:  # a store's group whose arrays record their reads
+        def __init__(self, path):
+            self.group, self.path = real_group(path), str(path)
+
+        def __contains__(self, name):
+            return name in self.group
+
+        def __getitem__(self, name):
+            return Array(self.group[name], self.path, name)
+
+    monkeypatch.setattr(data_module, "MEMORY_STORE_MB", 0)  # every read through the group
+    monkeypatch.setattr(data_module, "_group", Recording)
+    if where == "evaluation":
+        path = f"{full_run[0].out_dir}/last.pt"
+        assert load_for_evaluation(path, shards_dir, "pdc-lite", "target").calibration == "pdc-lite"
+    else:  # an adapting run's PDC-Lite at each epoch's target evaluation, and its target batches
+        cfg = _cfg(tmp_path / "run", method="adaptlps", epochs=1)
+        assert cfg.calibrates
+        train(cfg, shards_dir)
+    calibration = {name for path, name in read if "target" in path and "train" in path}
+    assert "range_image" in calibration and not calibration & {"semantic", "instance"}
+
+
 def test_init_from_starts_a_fresh_run_from_a_trained_model(full_run, shards_dir, tmp_path):
     cfg, _ = full_run
     source = load_checkpoint(f"{cfg.out_dir}/last.pt")
