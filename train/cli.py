@@ -121,13 +121,29 @@ def _device_preset(cfg: TrainConfig, config_file, overrides) -> TrainConfig:
     help="Which stores: the dataset's scans as target, as source (in-domain tests), or the "
     "run's virtual scans.",
 )
-def eval_main(checkpoint, shards_dir, json_path, split, calibration, workers, dataset, role):
+@click.option(
+    "--set",
+    "settings",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="A post-processing or evaluation setting in place of the run's (e.g. knn=0).",
+)
+def eval_main(
+    checkpoint, shards_dir, json_path, split, calibration, workers, dataset, role, settings
+):
     """Evaluate CHECKPOINT on the target stores in SHARDS_DIR; print the PQ table."""
     from adaptlps.train.evaluate import evaluate_checkpoint
 
     try:
         result = evaluate_checkpoint(
-            checkpoint, shards_dir, split, calibration, workers, dataset=dataset, role=role
+            checkpoint,
+            shards_dir,
+            split,
+            calibration,
+            workers,
+            dataset=dataset,
+            role=role,
+            settings=settings,
         )
         space = label_space(result["label_space"])
     except AdaptLPSError as err:

@@ -210,6 +210,14 @@ class TrainConfig:
     # demo pair: PQ_th 8.0 -> 11.9 at 1 m (same checkpoint), while ground-truth centres and
     # offsets still score PQ_th 99.8 (2 m: 99.1, it starts merging neighbours).
     center_merge_m: float = 1.0
+    # RangeNet++'s kNN refinement of the semantic labels before the grouping (its defaults: k 5
+    # in a 5 x 5 window, 1 m cutoff; postprocess.knn_refine); 0 = off. Chosen on the source
+    # side: on their virtual validation scans the benchmark's six first-seed source-only and
+    # AdaptLPS models (trained without it) gain 0.3-2.0 PQ. On the target, the oracles: nuscenes
+    # PQ 48.4 -> 51.6 (PQ_th 32.9 -> 36.9), pandaset 40.8 -> 41.8.
+    knn: int = 5
+    knn_window: int = 5
+    knn_cutoff_m: float = 1.0
     top_k: int = 100
     eval_min_points: int = 15  # nuScenes convention (SemanticKITTI: 50)
     eval_on_points: bool = True  # evaluate on every 3D point where the store keeps them
@@ -269,6 +277,13 @@ class TrainConfig:
             raise ConfigError(f"nms_kernel must be odd and positive, got {self.nms_kernel}")
         if self.center_sigma_scale < 0:
             raise ConfigError(f"center_sigma_scale must be >= 0, got {self.center_sigma_scale}")
+        if self.knn < 0 or self.knn_window < 1 or self.knn_window % 2 == 0:
+            raise ConfigError(
+                f"knn must be >= 0 and knn_window odd and positive, got {self.knn}, "
+                f"{self.knn_window}"
+            )
+        if self.knn_cutoff_m <= 0:
+            raise ConfigError(f"knn_cutoff_m must be positive, got {self.knn_cutoff_m}")
         if self.center_merge_m < 0:
             raise ConfigError(f"center_merge_m must be >= 0, got {self.center_merge_m}")
         if self.lr is not None and self.lr <= 0:

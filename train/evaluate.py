@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +23,7 @@ from adaptlps.shared.labels import LabelSpace, label_space
 from adaptlps.train.adapt import build_adapter
 from adaptlps.train.calibration import recalibrate_bn
 from adaptlps.train.checkpoint import config_of, load_checkpoint, restore_module
-from adaptlps.train.config import TrainConfig
+from adaptlps.train.config import TrainConfig, apply_overrides
 from adaptlps.train.data import DataStats, ShardSet, eval_loader, find_stores
 from adaptlps.train.distributed import device_of
 from adaptlps.train.metrics import PanopticEvaluator
@@ -30,6 +31,21 @@ from adaptlps.train.model import autocast, build_model, memory_format
 from adaptlps.train.postprocess import panoptic_from_outputs, to_points
 
 CALIBRATIONS = ("none", "pdc-lite", "pdc")
+# What an evaluation may set differently from the run (adaptlps-eval --set): post-processing and
+# evaluation only, never what the network was trained with.
+EVAL_SETTINGS = (
+    "center_threshold",
+    "nms_kernel",
+    "center_merge_m",
+    "knn",
+    "knn_window",
+    "knn_cutoff_m",
+    "top_k",
+    "eval_min_points",
+    "eval_on_points",
+    "eval_batch_size",
+    "workers",
+)
 # Whose scans an evaluation reads: the real target scans, the real source scans (in-domain), or
 # the virtual scans the run trained on.
 ROLES = ("target", "source", "virtual")
@@ -150,6 +166,9 @@ def panoptic_of(
         ignore_index=space.ignore_index,
         xyz=xyz,
         merge_radius=cfg.center_merge_m,
+        knn=cfg.knn,
+        knn_window=cfg.knn_window,
+        knn_cutoff=cfg.knn_cutoff_m,
     )
 
 
@@ -246,6 +265,7 @@ def load_for_evaluation(
     dataset: str | None = None,
     workers: int | None = None,
     device: torch.device | None = None,
+    settings: Sequence[str] = (),
 ) -> EvalModel:
     """Load a checkpoint and recalibrate its batch norms on ``role``'s training stores if asked.
 
@@ -254,11 +274,25 @@ def load_for_evaluation(
         role, dataset: which stores (see ``evaluate_checkpoint``).
         workers: loader processes (default: the checkpoint's).
         device: default: the checkpoint's setting.
+        settings: ``key=value`` changes of the run's post-processing and evaluation settings
+            (``EVAL_SETTINGS``), e.g. ``knn=0``.
+
+    Raises:
+        ConfigError: a setting outside ``EVAL_SETTINGS`` or a bad value.
     """
     state = load_checkpoint(path)
     cfg = config_of(state, path)
     if workers is not None:
         cfg = dataclasses.replace(cfg, workers=workers)
+    if settings:
+        keys = [item.partition("=")[0].strip() for item in settings]
+        other = [k for k in keys if k not in EVAL_SETTINGS]
+        if other:
+            raise ConfigError(
+                "an evaluation sets post-processing and evaluation only "
+                f"({', '.join(EVAL_SETTINGS)}), not {', '.join(other)}"
+            )
+        cfg = apply_overrides(cfg, settings)
     if role not in ROLES:
         raise ConfigError(f"role must be one of {', '.join(ROLES)}, got {role!r}")
     if dataset and role == "virtual":
@@ -310,6 +344,7 @@ def evaluate_checkpoint(
     workers: int | None = None,
     dataset: str | None = None,
     role: str = "target",
+    settings: Sequence[str] = (),
 ) -> dict:
     """Evaluate a checkpoint on the target (or source) stores of one split.
 
@@ -324,12 +359,16 @@ def evaluate_checkpoint(
             tests) or ``virtual`` (the virtual scans the run trained on; with ``pdc-lite``
             calibrated on its virtual training scans: PDC-Lite's control, which should change
             next to nothing).
+        settings: ``key=value`` post-processing and evaluation settings (``EVAL_SETTINGS``)
+            in place of the run's.
 
     Returns:
         ``{"checkpoint", "split", "calibration", "label_space",
         "metrics": PanopticEvaluator.compute()}``.
     """
-    m = load_for_evaluation(path, shards_dir, calibration, role, dataset, workers)
+    m = load_for_evaluation(
+        path, shards_dir, calibration, role, dataset, workers, settings=settings
+    )
     stores = find_stores(m.cfg, shards_dir, role, split)
     shards = ShardSet(stores, m.stats, m.space, with_points=m.cfg.eval_on_points, targets=False)
     metrics = evaluate(m.model, shards, m.cfg, m.space, m.device, adapter=m.adapter)

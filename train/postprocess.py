@@ -24,10 +24,15 @@ def panoptic_from_outputs(
     majority_vote: bool = True,
     xyz: torch.Tensor | None = None,
     merge_radius: float = 0.0,
+    knn: int = 0,
+    knn_window: int = 5,
+    knn_cutoff: float = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Panoptic segmentation of a batch (Panoptic-DeepLab style grouping).
 
-    1. semantic = argmax of the logits over every class but ``ignore_index``;
+    1. semantic = argmax of the logits over every class but ``ignore_index``; with ``knn`` > 0
+       refined by :func:`knn_refine` (each pixel takes the majority class of its neighbours
+       nearest in range, RangeNet++'s post-processing);
     2. centres = local maxima of the heatmap (``nms_kernel`` max-pool) above ``threshold``, the
        ``top_k`` highest per image;
     3. with metric offsets and ``merge_radius`` > 0, a centre whose voted 3D position lies
@@ -50,6 +55,8 @@ def panoptic_from_outputs(
         mask: (B, H, W) bool valid pixels, or None (labels outside it are 0).
         xyz: (B, 3, H, W) the pixels' points in metres; required with metric offsets.
         merge_radius: metres; 0 keeps every peak (pixel offsets ignore it).
+        knn, knn_window, knn_cutoff: :func:`knn_refine`'s k, window and cutoff (metres); knn 0
+            leaves the argmax as it is. Needs ``xyz``.
 
     Returns:
         semantic (B, H, W) int64 and instance (B, H, W) int64: instance ids 1..top_k on thing
@@ -60,6 +67,11 @@ def panoptic_from_outputs(
     logits = semantic_logits.float().clone()
     logits[:, ignore_index] = -torch.inf
     semantic = logits.argmax(1)
+    if knn > 0:
+        if xyz is None:
+            raise ValueError("the kNN refinement needs the pixels' points (xyz)")
+        valid = mask if mask is not None else (xyz != 0).any(1)
+        semantic = knn_refine(semantic, xyz.float().norm(dim=1), valid, knn, knn_window, knn_cutoff)
     is_thing = torch.zeros(C, dtype=torch.bool, device=device)
     is_thing[list(things)] = True
     thing = is_thing[semantic]
@@ -119,6 +131,56 @@ def panoptic_from_outputs(
     if mask is not None:
         semantic = torch.where(mask, semantic, torch.zeros_like(semantic))
     return semantic, instance
+
+
+@torch.no_grad()
+def knn_refine(
+    semantic: torch.Tensor,
+    ranges: torch.Tensor,
+    mask: torch.Tensor,
+    k: int = 5,
+    window: int = 5,
+    cutoff: float = 1.0,
+) -> torch.Tensor:
+    """Range-image kNN label refinement (Milioto et al., RangeNet++, 2019).
+
+    A range-image network's labels bleed across depth edges: the pixels around a pedestrian,
+    on the wall behind it, come out as pedestrian. Each valid pixel here takes the majority class
+    of the ``k`` valid pixels of its ``window`` x ``window`` neighbourhood nearest to it in range
+    (itself included, at distance 0; among equal ranges the nearest in the image), counting
+    only those within ``cutoff`` metres; its own class wins ties. Windows stop at the image's
+    edges (no wrap at the azimuth seam, so that a crop is not joined end to end).
+
+    Args:
+        semantic: (B, H, W) int64 classes.
+        ranges: (B, H, W) metres.
+        mask: (B, H, W) bool pixels with a return (the others neither vote nor change).
+
+    Returns:
+        (B, H, W) int64 refined classes.
+    """
+    B, H, W = semantic.shape
+    pad = window // 2
+    n = window * window
+
+    def windows(x: torch.Tensor) -> torch.Tensor:  # (B, H, W) -> (B, n, H, W)
+        return F.unfold(x[:, None].float(), window, padding=pad).view(B, n, H, W)
+
+    near = (windows(ranges) - ranges[:, None].float()).abs()
+    # Equal ranges (a flat patch) go to the neighbours nearest in the image: a millimetre per
+    # pixel of offset, below any range difference that matters.
+    step = torch.arange(window, device=ranges.device, dtype=torch.float32) - pad
+    offset = (step[:, None] ** 2 + step[None, :] ** 2).sqrt().reshape(1, n, 1, 1)
+    near = near + 1e-3 * offset
+    near = near.masked_fill(windows(mask) == 0, torch.inf)  # padding and pixels without a return
+    dist, idx = near.topk(min(k, n), dim=1, largest=False)
+    labels = windows(semantic).gather(1, idx).long()
+    weight = (dist <= cutoff).float()
+    C = int(semantic.max()) + 1 if semantic.numel() else 1
+    votes = torch.zeros(B, C, H, W, device=semantic.device)
+    votes.scatter_add_(1, labels, weight)
+    votes.scatter_add_(1, semantic[:, None], torch.full_like(weight[:, :1], 0.5))  # ties: keep
+    return torch.where(mask, votes.argmax(1), semantic)
 
 
 def _covered(centre: torch.Tensor, valid: torch.Tensor, radius: float) -> torch.Tensor:

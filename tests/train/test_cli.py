@@ -63,6 +63,14 @@ def test_train_then_eval_prints_the_table_and_writes_json(shards_dir, tmp_path):
         assert result.exit_code == 0, result.output
         assert json.loads(result.stdout)["metrics"]["PQ"] == data["metrics"]["PQ"]
     assert not (out / "eval-target-val.json").exists()
+    # --set changes post-processing for this evaluation; what the network trained with, never.
+    plain = ["--set", "knn=0", "--set", "center_threshold=0.2", "--json", "-"]
+    result = runner.invoke(eval_main, [str(out / "best.pt"), str(shards_dir), *plain])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["metrics"]["scans"] == 4
+    result = runner.invoke(eval_main, [str(out / "best.pt"), str(shards_dir), "--set", "lr=1"])
+    assert result.exit_code == 1 and result.output.count("\n") == 1
+    assert "post-processing and evaluation only" in result.output and "not lr" in result.output
 
 
 def test_errors_are_one_line_and_non_zero(shards_dir, tmp_path):

@@ -78,3 +78,10 @@ def test_imn_trained_end_to_end_needs_the_target_backward():
         TrainConfig(method="adaptlps", imn_weight=0.0, target_backward=False)
     TrainConfig(method="adaptlps", imn_weight=1.0, target_backward=False)
     TrainConfig(method="gca", imn=False, imn_weight=0.0, target_backward=False)
+
+
+def test_knn_settings_are_checked():
+    for bad in ({"knn": -1}, {"knn_window": 4}, {"knn_window": 0}, {"knn_cutoff_m": 0.0}):
+        with pytest.raises(ConfigError, match="knn"):
+            TrainConfig(**bad)
+    assert TrainConfig(knn=0).knn == 0  # off

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from adaptlps.train.data import to_local
-from adaptlps.train.postprocess import panoptic_from_outputs, to_points
+from adaptlps.train.postprocess import knn_refine, panoptic_from_outputs, to_points
 
 CAR, ROAD = 1, 2
 
@@ -157,3 +157,46 @@ def test_centres_that_vote_for_one_point_merge_and_neighbours_do_not():
         logits, heat, offset, (CAR,), nms_kernel=3, xyz=xyz, merge_radius=2.0
     )
     assert too_wide.unique().numel() == 1  # a radius beyond the gap joins the neighbours too
+
+
+def test_knn_refine_gives_back_the_labels_that_bled_across_a_depth_edge():
+    PED, WALL = 1, 2
+    H, W = 6, 12
+    ranges = torch.full((1, H, W), 10.0)  # a wall at 10 m ...
+    ranges[0, 1:5, 4:7] = 5.0  # ... and a pedestrian 5 m in front of it
+    truth = torch.where(ranges == 5.0, PED, WALL)
+    predicted = truth.clone()
+    predicted[0, 2, 7] = PED  # the pedestrian bled onto the wall behind it
+    predicted[0, 0, 0] = PED  # and one wall pixel is noise
+    mask = torch.ones(1, H, W, dtype=torch.bool)
+    refined = knn_refine(predicted, ranges, mask, k=5, window=5, cutoff=1.0)
+    assert torch.equal(refined, truth)
+    # A pixel without a return neither changes nor votes.
+    predicted = truth.clone()
+    mask[0, 1:5, 8:10] = False
+    predicted[0, 1:5, 8:10] = PED
+    refined = knn_refine(predicted, ranges, mask)
+    assert torch.equal(refined[mask], truth[mask]) and (refined[0, 1:5, 8:10] == PED).all()
+    # Alone at its depth (every neighbour beyond the cutoff), a pixel keeps its own label.
+    ranges[0, 3, 10] = 30.0
+    predicted[0, 3, 10] = PED
+    assert knn_refine(predicted, ranges, mask)[0, 3, 10] == PED
+    # Ties keep the pixel's own label: k = 2, itself against one neighbour of another class.
+    one = torch.tensor([[[PED, WALL]]])
+    flat = torch.tensor([[[1.0, 1.0]]])
+    assert torch.equal(knn_refine(one, flat, torch.ones(1, 1, 2, dtype=torch.bool), k=2), one)
+
+
+def test_knn_refinement_inside_the_panoptic_post_processing():
+    logits, heat, offset, sem = _scene()
+    H, W = sem.shape
+    xyz = torch.zeros(1, 3, H, W)
+    xyz[0, 0] = 10.0  # every pixel 10 m away: the refinement may change only isolated noise
+    noisy = logits.clone()
+    noisy[0, :, 5, 8] = torch.tensor([0.0, 5.0, 0.0])  # one road pixel comes out as car
+    plain, _ = panoptic_from_outputs(noisy, heat, offset, (CAR,), xyz=None)
+    assert plain[0, 5, 8] == CAR
+    refined, _ = panoptic_from_outputs(noisy, heat, offset, (CAR,), xyz=xyz, knn=5)
+    assert refined[0, 5, 8] == ROAD and torch.equal(refined[0], sem)
+    with pytest.raises(ValueError, match="kNN"):
+        panoptic_from_outputs(noisy, heat, offset, (CAR,), knn=5)
