@@ -752,4 +752,7 @@ DIFFERENCES = [
     "statistics), since nuScenes-style intensities sit about 3 standard deviations below "
     "KITTI-style ones; the paper's IMN is trained end to end only, and Table IV's last row "
     "measures it.",
+    "- **Post-processing.** Every evaluation refines the semantic labels with RangeNet++'s "
+    "kNN post-processing (the 5 pixels nearest in range in a 5 x 5 window, 1 m cutoff; "
+    "`knn = 0` turns it off) before the Panoptic-DeepLab grouping.",
 ]
