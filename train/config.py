@@ -211,7 +211,8 @@ class TrainConfig:
     # offsets still score PQ_th 99.8 (2 m: 99.1, it starts merging neighbours).
     center_merge_m: float = 1.0
     # RangeNet++'s kNN refinement of the semantic labels before the grouping (its defaults: k 5
-    # in a 5 x 5 window, 1 m cutoff; postprocess.knn_refine); 0 = off. Chosen on the source
+    # in a 5 x 5 window, 1 m cutoff; postprocess.knn_refine) in every evaluation; 0 = off. The
+    # target pseudo-labels of instance-aware sampling take the plain argmax. Chosen on the source
     # side: on their virtual validation scans the benchmark's six first-seed source-only and
     # AdaptLPS models (trained without it) gain 0.3-2.0 PQ. On the target, the oracles: nuscenes
     # PQ 48.4 -> 51.6 (PQ_th 32.9 -> 36.9), pandaset 40.8 -> 41.8.
