@@ -725,7 +725,7 @@ def write_report(
     n = len(cfg.seeds)
     seeds = f"{n} seeds on the main pair, one elsewhere" if n > 1 else "One seed"
     L += ["## Where this differs from the paper, and why", ""]
-    L += [d.format(seeds=seeds) for d in DIFFERENCES]
+    L += [d.format(seeds=seeds, steps=cfg.source_steps, adapt=cfg.adapt_steps) for d in DIFFERENCES]
     tmp = report.with_suffix(".tmp")
     tmp.write_text("\n".join(L) + "\n")
     os.replace(tmp, report)
@@ -737,11 +737,11 @@ DIFFERENCES = [
     "nuScenes (34k) and PandaSet (6k). The domain gaps are the simulated ones: sensor geometry "
     "(beams, field of view, mounting height), intensity calibration and scene style (suburban "
     "against urban). Absolute PQ values are therefore not comparable with the paper's.",
-    "- **Scale.** A 0.25 M-parameter range-image network trained for a few hundred steps on "
-    "2 CPU cores, where the paper trains EfficientLPS (and BonnetalPS) for 200 epochs at batch "
-    "12 on "
-    "GPUs. Thing classes (small, few instances per scan) suffer most from the short schedule: "
-    "PQ<sup>Th</sup> stays low for every method, so most of any difference is in stuff classes.",
+    "- **Scale.** A 0.25 M-parameter range-image network trained for {steps} steps from "
+    "scratch ({adapt} to fine-tune) on 2 CPU cores, where the paper trains EfficientLPS (and "
+    "BonnetalPS) for 200 epochs at batch 12 on GPUs. Thing classes (small, few instances per "
+    "scan) suffer most from the short schedule: compare PQ<sup>Th</sup> with PQ<sup>St</sup> in "
+    "Table II.",
     "- **Protocol.** Adapting methods fine-tune the source-only model for a fixed number of steps "
     "with Adam (the paper's BonnetalPS setting); SGD at 0.07 diverged when fine-tuning at this "
     "scale. Model selection uses source-validation PQ, never target labels.",
