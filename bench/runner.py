@@ -303,8 +303,9 @@ class Runner:
                 extra / "fidelity.log",
             )
             self._timed("extra/fidelity", seconds)
+        seed = self.plan.config.seeds[0]
         # PDC and PDC-Lite on the main pair's AdaptLPS model: the same evaluation three times.
-        adapt = self.plan.run(f"{main.name}/adaptlps/s{self.plan.config.seeds[0]}")
+        adapt = self.plan.run(f"{main.name}/adaptlps/s{seed}")
         for calibration in ("none", "pdc-lite", "pdc"):
             path = extra / f"calibration-{calibration}.json"
             if path.exists():
@@ -325,7 +326,6 @@ class Runner:
             self._timed(f"extra/calibration-{calibration}", seconds)
         # PDC-Lite's mean and variance apart, on every pair's first-seed models.
         pdc_json = extra / "pdc_lite.json"
-        seed = self.plan.config.seeds[0]
         models = [
             self.runs_dir / f"{pair.name}/{method}/s{seed}" / "best.pt"
             for pair in self.plan.config.pairs
@@ -360,7 +360,6 @@ class Runner:
             self._timed("extra/bench_ot", seconds)
         # The step of each method on the same batches, stepped in turn (they share the load).
         step_log = extra / "adapt_step.txt"
-        seed = self.plan.config.seeds[0]
         methods = [f"{main.name}/{m}/s{seed}" for m in ("source-only", *ADAPTING)]
         nograd = f"{main.name}/ablation-M6-nograd/s{seed}"
         methods += [nograd] if any(r.name == nograd for r in self.plan.runs) else []

@@ -30,7 +30,12 @@ import torch
 
 from adaptlps.train.calibration import recalibrate_bn
 from adaptlps.train.data import ShardSet, find_stores, select_stores
-from adaptlps.train.evaluate import _PreparedBatches, evaluate, load_for_evaluation
+from adaptlps.train.evaluate import (
+    _PreparedBatches,
+    calibrated,
+    evaluate,
+    load_for_evaluation,
+)
 
 RANGE = 0  # the range channel of the network's input image
 
@@ -69,8 +74,8 @@ def _ranges(shards: ShardSet, count: int = 40) -> np.ndarray:
 
 
 def analyse(path: str, shards_dir: str, quantile: float) -> dict:
+    # The network as the target meets it (its target statistics, IMN), before any calibration.
     plain = load_for_evaluation(path, shards_dir, "none", "target", workers=0)
-    pdc = load_for_evaluation(path, shards_dir, "pdc-lite", "target", workers=0)
     cfg, space, stats, device = plain.cfg, plain.space, plain.stats, plain.device
     val = ShardSet(
         find_stores(cfg, shards_dir, "target", "val"),
@@ -83,21 +88,22 @@ def analyse(path: str, shards_dir: str, quantile: float) -> dict:
     calibration = ShardSet(find_stores(cfg, shards_dir, "target", "train"), stats, space, **images)
     trained_on = ShardSet(select_stores(cfg, shards_dir).train, stats, space, **images)
     cut = float(np.quantile(_ranges(trained_on), quantile))
+    pdc = calibrated(plain.model, plain.adapter, calibration, cfg, device)  # adaptlps-eval's
     near = copy.deepcopy(plain.model)
     batches = _PreparedBatches(calibration, plain.adapter, cfg, device)
     recalibrate_bn(near, _NearBatches(batches, cut), mode="first")
     models = {
         "none": plain.model,
-        "pdc-lite": pdc.model,
-        "pdc-lite mean only": _with_first_bn(plain.model, pdc.model, plain.model),
-        "pdc-lite variance only": _with_first_bn(plain.model, plain.model, pdc.model),
+        "pdc-lite": pdc,
+        "pdc-lite mean only": _with_first_bn(plain.model, pdc, plain.model),
+        "pdc-lite variance only": _with_first_bn(plain.model, plain.model, pdc),
         "pdc-lite without far returns": near.eval(),
     }
     pq = {}
     for name, model in models.items():
         metrics = evaluate(model, val, cfg, space, device, adapter=plain.adapter)
         pq[name] = {k: float(metrics[k]) for k in ("PQ", "PQ_th", "PQ_st", "mIoU")}
-    trained, target = plain.model.first_bn, pdc.model.first_bn
+    trained, target = plain.model.first_bn, pdc.first_bn
     ratio = (target.running_var / trained.running_var).numpy()
     shift = (target.running_mean - trained.running_mean).abs() / trained.running_var.sqrt()
     return {

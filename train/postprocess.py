@@ -71,7 +71,8 @@ def panoptic_from_outputs(
         if xyz is None:
             raise ValueError("the kNN refinement needs the pixels' points (xyz)")
         valid = mask if mask is not None else (xyz != 0).any(1)
-        semantic = knn_refine(semantic, xyz.float().norm(dim=1), valid, knn, knn_window, knn_cutoff)
+        ranges = xyz.float().norm(dim=1)
+        semantic = knn_refine(semantic, ranges, valid, knn, knn_window, knn_cutoff, C)
     is_thing = torch.zeros(C, dtype=torch.bool, device=device)
     is_thing[list(things)] = True
     thing = is_thing[semantic]
@@ -141,6 +142,7 @@ def knn_refine(
     k: int = 5,
     window: int = 5,
     cutoff: float = 1.0,
+    num_classes: int | None = None,
 ) -> torch.Tensor:
     """Range-image kNN label refinement (Milioto et al., RangeNet++, 2019).
 
@@ -155,6 +157,8 @@ def knn_refine(
         semantic: (B, H, W) int64 classes.
         ranges: (B, H, W) metres.
         mask: (B, H, W) bool pixels with a return (the others neither vote nor change).
+        num_classes: above every class id (default: taken from ``semantic``, which costs a
+            device sync on the GPU).
 
     Returns:
         (B, H, W) int64 refined classes.
@@ -176,7 +180,7 @@ def knn_refine(
     dist, idx = near.topk(min(k, n), dim=1, largest=False)
     labels = windows(semantic).gather(1, idx).long()
     weight = (dist <= cutoff).float()
-    C = int(semantic.max()) + 1 if semantic.numel() else 1
+    C = num_classes or (int(semantic.max()) + 1 if semantic.numel() else 1)
     votes = torch.zeros(B, C, H, W, device=semantic.device)
     votes.scatter_add_(1, labels, weight)
     votes.scatter_add_(1, semantic[:, None], torch.full_like(weight[:, :1], 0.5))  # ties: keep
