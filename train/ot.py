@@ -35,6 +35,8 @@ How this one is fast and float32-safe:
 * Batched over a leading dimension (e.g. the OT scales), so one loop serves all scales.
 * On the CPU each iteration is one compiled sweep over the matrix (``ot_cpu.py``): row i's dot
   product gives the new u_i, and the same row, still in cache, is added into the column sums. On
+  one thread the whole loop is one compiled call (no Python between two sweeps); with the rows
+  split between threads, a Python loop calls the threaded kernels. On
   other devices the same iteration is two torch matrix-vector products. Outside the loop the CPU
   reads the cost twice (once for its finiteness check and c-transforms, once to build the kernel)
   and the plan once (scaling it and checking it in the same pass).
@@ -56,6 +58,7 @@ import numpy as np
 import torch
 
 from adaptlps.shared.errors import AdaptLPSError
+from adaptlps.train import ot_cpu
 from adaptlps.train.config import OT_REG_TYPES
 
 _NONFINITE_COST = "sinkhorn_unbalanced: the cost has non-finite entries"
@@ -409,7 +412,7 @@ def _solve(a, b, cost, reg, rho1, rho2, max_iter, tol, translate, tau, omega, po
         f, g = f + reg * lu, g + reg * lv
         return f, g, torch.zeros_like(lu), torch.zeros_like(lv), build(f, g, kernel)
 
-    relax = _Relaxation(omega)
+    relax = _Relaxation(omega, max_iter)
     for iterations in range(1, max_iter + 1):
         kv = pool.matmul(kernel, lv.exp()[:, :, None])[:, :, 0]  # (S, n)
         # Marginal error of the current state: rows from this product, columns from the last step.
@@ -479,9 +482,7 @@ def _solve_fused(a, b, cost, reg, rho1, rho2, max_iter, tol, translate, tau, ome
     # The same iteration on the CPU with one pass over the matrix per iteration (ot_cpu.py). The
     # relaxation factor of an iteration comes from the error measured in the previous one (the
     # sweep updates u while it measures): the same fixed point, and in bench_ot the same
-    # iteration counts as _solve (19, 20, 19 at n = 1024, 2048, 4096).
-    from adaptlps.train import ot_cpu
-
+    # iteration counts as _solve (17, 18, 17 at n = 1024, 2048, 4096).
     p = _Problem.of(a, b, reg, rho1, rho2)
     masks = (p.row_ok, p.col_ok) if p.padded else None
     vec = {k: getattr(p, k).numpy() for k in ("row_ok", "col_ok", "log_a", "log_b")}
@@ -530,30 +531,39 @@ def _solve_fused(a, b, cost, reg, rho1, rho2, max_iter, tol, translate, tau, ome
             floor_b, reg, p.inv1, p.inv2, p.fi2, p.damp2, w, translate, strict, col_err,
         )  # fmt: skip
 
-    relax = _Relaxation(omega)
-    w = relax.omega
-    for iterations in range(1, max_iter + 1):
-        saved = lu.copy()
-        if not sweep(w, True):
-            # A row's mass underflowed: absorb and sweep again (rare: entries <= 1).
-            lu[:] = saved
-            absorb()
+    relax = _Relaxation(omega, max_iter)
+    if len(chunks) == 1 and K.dtype == np.float32:
+        # One thread: the loop below, compiled whole (ot_cpu.solve_serial).
+        iterations, absorptions = ot_cpu.solve_serial(
+            K, cost.numpy(), f, g, lu, lv, ktu, row_err, col_err, err, vec["log_a"],
+            vec["log_b"], a_np, b_np, vec["row_ok"], vec["col_ok"], p.padded, floor_a, floor_b,
+            reg, p.inv1, p.inv2, p.fi1, p.fi2, p.damp1, p.damp2, translate, tau, tol, max_iter,
+            relax.state, relax.history,
+        )  # fmt: skip
+    else:  # the kernels split between threads (or float64): the same loop in Python
+        w = relax.omega
+        for iterations in range(1, max_iter + 1):
             saved = lu.copy()
-            sweep(w, False)
-        err = np.maximum(row_err, col_err)
-        worst = float(err.max())
-        if worst < tol:
-            lu[:] = saved  # the state the error was measured on
-            iterations -= 1
-            break
-        biggest = finish(w, True)
-        if biggest < 0:
-            absorb()  # a column's mass underflowed: absorb and recompute the sums
-            ot_cpu.column_sums(K, lu, vec["row_ok"], ktu)
-            biggest = finish(w, False)
-        if biggest > tau:
-            absorb()
-        w = relax.update(worst, tol)
+            if not sweep(w, True):
+                # A row's mass underflowed: absorb and sweep again (rare: entries <= 1).
+                lu[:] = saved
+                absorb()
+                saved = lu.copy()
+                sweep(w, False)
+            err = np.maximum(row_err, col_err)
+            worst = float(err.max())
+            if worst < tol:
+                lu[:] = saved  # the state the error was measured on
+                iterations -= 1
+                break
+            biggest = finish(w, True)
+            if biggest < 0:
+                absorb()  # a column's mass underflowed: absorb and recompute the sums
+                ot_cpu.column_sums(K, lu, vec["row_ok"], ktu)
+                biggest = finish(w, False)
+            if biggest > tau:
+                absorb()
+            w = relax.update(worst, tol)
 
     finite = ot_cpu.parallel_scale_plan(chunks, K, lu, lv)
     f_t, g_t = torch.from_numpy(f + reg * lu), torch.from_numpy(g + reg * lv)
@@ -591,44 +601,44 @@ class _Relaxation:
     Sinkhorn is block Gauss-Seidel on a two-block (bipartite) system, so near the solution Young's
     SOR theory applies: with the Gauss-Seidel rate q, the best factor is 2 / (1 + sqrt(1 - q)) and
     the over-relaxed rate then is omega - 1 (Thibault et al. 2017, "Overrelaxed Sinkhorn-Knopp").
-    "auto" runs plain steps first, estimates q from the marginal error's decay, and re-estimates
-    it every ``window`` steps from the observed rate r of the relaxed iteration (SOR's eigenvalue
+    "auto" runs ``first`` plain steps, estimates q from the marginal error's decay over the last
+    of them, and re-estimates it every ``window`` steps from the observed rate r of the relaxed
+    iteration (SOR's eigenvalue
     relation (r + omega - 1)^2 = r omega^2 q). The factor only grows while the iteration is
     under-relaxed (r > omega - 1). Any sign of divergence (the error 10x above its best) drops back
     to plain steps, which converge from anywhere, so the fixed point is never at risk.
+
+    The first estimate after 4 steps rather than 12 (the first re-estimate point of a 6-step
+    window): on 960 problems (n = 256-2048, reg 0.01-0.2, reg_m 0.3-10, both reg_types, tol
+    1e-5 and 1e-4) 4-14% fewer iterations in all, fewer in 63% of them and more in 5-7% (by up
+    to 1.5x, once 4.6x; all at reg <= 0.02, where the error decays unevenly).
+
+    The steps are ``ot_cpu.relax_update`` (compiled, so that the CPU solver's serial loop runs
+    them too); this class holds their state.
     """
 
-    def __init__(self, omega: float | str, window: int = 6, cap: float = 1.9):
-        self.auto = omega == "auto"
-        if not self.auto and not 0.0 < float(omega) < 2.0:
+    def __init__(
+        self, omega: float | str, max_iter: int, window: int = 6, cap: float = 1.9, first: int = 4
+    ):
+        auto = omega == "auto"
+        if not auto and not 0.0 < float(omega) < 2.0:
             raise ValueError(f"omega must be in (0, 2) or 'auto', got {omega!r}")
-        self.omega = 1.0 if self.auto else float(omega)
-        self.window, self.cap = window, cap
-        self.history: list[float] = []
-        self.best = math.inf
-        self.safe = False
+        self.state = np.zeros(ot_cpu.RELAX_STATE)
+        self.state[ot_cpu.RELAX_OMEGA] = 1.0 if auto else float(omega)
+        self.state[ot_cpu.RELAX_BEST] = math.inf
+        self.state[ot_cpu.RELAX_AUTO] = float(auto)
+        self.state[ot_cpu.RELAX_WINDOW] = window
+        self.state[ot_cpu.RELAX_CAP] = cap
+        self.state[ot_cpu.RELAX_FIRST] = first
+        self.history = np.zeros(max_iter + 1)
+        self._update = ot_cpu.relax_update
+
+    @property
+    def omega(self) -> float:
+        return float(self.state[ot_cpu.RELAX_OMEGA])
 
     def update(self, err: float, tol: float) -> float:
-        self.history.append(err)
-        self.best = min(self.best, err)
-        if err > 10.0 * self.best and self.omega != 1.0:
-            self.omega, self.safe = 1.0, True
-            return self.omega
-        k = len(self.history)
-        if not self.auto or self.safe or k % self.window or k <= self.window + 1:
-            return self.omega
-        if err < 100.0 * tol:
-            return self.omega  # near the float floor the decay is noise, keep what works
-        old = self.history[-1 - self.window]
-        if not (0.0 < err < old):
-            return self.omega
-        r = (err / old) ** (1.0 / self.window)
-        if r <= self.omega - 1.0 + 0.02:
-            return self.omega  # already at (or past) the optimum: the rate is omega - 1
-        q = ((r + self.omega - 1.0) / self.omega) ** 2 / r
-        q = min(max(q, 0.0), 0.9999)
-        self.omega = min(self.cap, max(self.omega, 2.0 / (1.0 + math.sqrt(1.0 - q))))
-        return self.omega
+        return self._update(self.state, self.history, float(err), float(tol))
 
 
 # --- the MS-FSOT loss -------------------------------------------------------------------------

@@ -419,6 +419,114 @@ def scale_plan(K, lu, lv, r0, r1):
     return nonfinite == 0.0
 
 
+# --- the whole iteration, compiled -------------------------------------------------------------
+
+# The over-relaxation factor's state (see ot._Relaxation): a float64 array of these entries.
+RELAX_OMEGA, RELAX_BEST, RELAX_SAFE, RELAX_AUTO, RELAX_WINDOW, RELAX_CAP, RELAX_COUNT = range(7)
+RELAX_FIRST = 7
+RELAX_STATE = 8
+
+
+@numba.njit(cache=True, nogil=True)
+def relax_update(state, history, err, tol):
+    """One step of ``ot._Relaxation``: record err, return the factor for the next iteration."""
+    k = int(state[RELAX_COUNT])
+    history[k] = err
+    k += 1
+    state[RELAX_COUNT] = k
+    if err < state[RELAX_BEST]:
+        state[RELAX_BEST] = err
+    omega = state[RELAX_OMEGA]
+    if err > 10.0 * state[RELAX_BEST] and omega != 1.0:
+        state[RELAX_OMEGA], state[RELAX_SAFE] = 1.0, 1.0
+        return 1.0
+    window, first = int(state[RELAX_WINDOW]), int(state[RELAX_FIRST])
+    if state[RELAX_AUTO] == 0.0 or state[RELAX_SAFE] != 0.0 or k < first:
+        return omega
+    # The first estimate after `first` iterations (over the steps since the second: the first
+    # error is measured before any column step), then one every `window`.
+    span = min(window, k - 2) if k == first else window
+    if k != first and (k - first) % window:
+        return omega
+    if err < 100.0 * tol:
+        return omega  # near the float floor the decay is noise, keep what works
+    old = history[k - 1 - span]
+    if not (0.0 < err < old):
+        return omega
+    r = (err / old) ** (1.0 / span)
+    if r <= omega - 1.0 + 0.02:
+        return omega  # already at (or past) the optimum: the rate is omega - 1
+    q = min(max(((r + omega - 1.0) / omega) ** 2 / r, 0.0), 0.9999)
+    omega = min(state[RELAX_CAP], max(omega, 2.0 / (1.0 + math.sqrt(1.0 - q))))
+    state[RELAX_OMEGA] = omega
+    return omega
+
+
+@numba.njit(cache=True, nogil=True)
+def _absorb(K, C, f, g, lu, lv, reg, row_ok, col_ok, padded):
+    # The scalings into the potentials, and the kernel rebuilt from them (float32).
+    f += reg * lu
+    g += reg * lv
+    lu[:] = 0.0
+    lv[:] = 0.0
+    build_kernel(K, C, f, g, np.float32(1.0 / reg), row_ok, col_ok, padded, 0, K.shape[1])
+
+
+@numba.njit(cache=True, nogil=True)
+def solve_serial(
+    K, C, f, g, lu, lv, ktu, row_err, col_err, err, log_a, log_b, a, b, row_ok, col_ok, padded,
+    floor_a, floor_b, reg, inv1, inv2, fi1, fi2, damp1, damp2, translate, tau, tol, max_iter,
+    relax, history,
+):  # fmt: skip
+    """The iterations of ``ot._solve_fused`` on one thread, float32: (iterations, absorptions).
+
+    The same steps as its loop over the threaded kernels, in one compiled call (at 1024 x 1024 a
+    sweep takes about 0.15 ms, and the Python between two sweeps cost a fifth of that). Updates
+    f, g, lu, lv, K, err (S,) and the relaxation state in place; the kernel is absorbed once
+    already (built from f and g).
+    """
+    S, n, _ = K.shape
+    saved = np.empty_like(lu)
+    absorptions, iterations = 1, 0
+    w = relax[RELAX_OMEGA]
+    for it in range(1, max_iter + 1):
+        iterations = it
+        saved[:] = lu
+        if not sweep(K, lu, lv, f, log_a, a, row_ok, floor_a, reg, inv1, fi1, damp1, w, True, 0, n,
+                     ktu, row_err):  # fmt: skip
+            # A row's mass underflowed: absorb and sweep again (rare: entries <= 1).
+            lu[:] = saved
+            _absorb(K, C, f, g, lu, lv, reg, row_ok, col_ok, padded)
+            absorptions += 1
+            saved[:] = lu
+            sweep(K, lu, lv, f, log_a, a, row_ok, floor_a, reg, inv1, fi1, damp1, w, False, 0, n,
+                  ktu, row_err)  # fmt: skip
+        worst = 0.0
+        for s in range(S):
+            e = row_err[s] if row_err[s] > col_err[s] or row_err[s] != row_err[s] else col_err[s]
+            err[s] = e
+            if e > worst or e != e:
+                worst = e
+        if worst < tol:
+            lu[:] = saved  # the state the error was measured on
+            iterations = it - 1
+            break
+        biggest = finish(ktu, lu, lv, f, g, log_a, log_b, b, row_ok, col_ok, floor_b, reg, inv1,
+                         inv2, fi2, damp2, w, translate, True, col_err)  # fmt: skip
+        if biggest < 0:
+            # A column's mass underflowed: absorb and recompute the sums.
+            _absorb(K, C, f, g, lu, lv, reg, row_ok, col_ok, padded)
+            absorptions += 1
+            column_sums(K, lu, row_ok, ktu)
+            biggest = finish(ktu, lu, lv, f, g, log_a, log_b, b, row_ok, col_ok, floor_b, reg,
+                             inv1, inv2, fi2, damp2, w, translate, False, col_err)  # fmt: skip
+        if biggest > tau:
+            _absorb(K, C, f, g, lu, lv, reg, row_ok, col_ok, padded)
+            absorptions += 1
+        w = relax_update(relax, history, worst, tol)
+    return iterations, absorptions
+
+
 # --- rows split between threads ------------------------------------------------------------------
 
 # From this many matrix entries on (8 MB in float32) the rows are split between threads. Measured

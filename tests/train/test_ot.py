@@ -358,6 +358,36 @@ def test_fused_rows_split_between_threads_give_the_torch_plan():
     assert torch.allclose(infos["fused"].log_u, infos["torch"].log_u, atol=1e-3)
 
 
+@pytest.mark.parametrize("reg", [0.05, 0.004])
+def test_the_compiled_serial_loop_takes_the_threaded_loops_steps(monkeypatch, reg):
+    # One thread runs the iterations in one compiled call (ot_cpu.solve_serial), threads in a
+    # Python loop over the threaded kernels: the same steps, absorptions (reg 0.004: the
+    # kernel underflows) and relaxation factor included. Two threads add the column sums in
+    # another order, so float32 rounding may move the stopping point by an iteration or so.
+    from adaptlps.train import ot_cpu
+
+    problems = [random_problem(seed, 40, 50, spread=2.0) for seed in (2, 3)]
+    a, b, cost = (
+        torch.tensor(np.stack(x), dtype=torch.float32) for x in zip(*problems, strict=True)
+    )
+    b[1, 45:] = 0.0  # padding in one problem
+    runs = {}
+    for threads, entries in ((1, ot_cpu.PARALLEL_ENTRIES), (2, 0)):
+        monkeypatch.setattr(ot_cpu, "PARALLEL_ENTRIES", entries)
+        assert len(ot_cpu.row_chunks(cost.numpy(), threads)) == threads
+        runs[threads] = sinkhorn_unbalanced(
+            a, b, cost, reg, 1.0, max_iter=20000, threads=threads, return_info=True
+        )
+    (serial, s_info), (threaded, t_info) = runs[1], runs[2]
+    assert s_info.converged and t_info.converged
+    assert s_info.absorptions == t_info.absorptions
+    assert abs(s_info.iterations - t_info.iterations) <= max(1, s_info.iterations // 100)
+    assert s_info.omega == pytest.approx(t_info.omega, rel=1e-4)
+    assert s_info.omega > 1.0 and (s_info.absorptions > 1) == (reg < 0.01)
+    assert torch.allclose(serial, threaded, rtol=1e-4, atol=1e-9)
+    assert torch.equal(s_info.error > 0, t_info.error > 0)
+
+
 def test_feature_cost_gives_the_loss_and_gradient_of_the_explicit_cost():
     # Two scales, one with the stuff/thing mask: the closed form of sum(P * C) in the features
     # must equal autograd through the explicit cost matrix, value and gradient.
