@@ -27,6 +27,7 @@ import numpy as np
 import ot
 import torch
 
+from adaptlps.shared.store import git_sha
 from adaptlps.train.ot import sinkhorn_unbalanced
 
 
@@ -74,7 +75,10 @@ def main() -> None:
     device = torch.device(args.device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     threads = torch.get_num_threads()
-    print(f"torch {torch.__version__} threads={threads} device={device}; POT {ot.__version__}")
+    print(
+        f"torch {torch.__version__} threads={threads} device={device}; POT {ot.__version__}; "
+        f"adaptlps at {git_sha()[:10]}"
+    )
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     header = (
         f"{'n':>5} {'reg':>5} | {'POT s':>7} {'it':>4} {'err':>7} | {'ours32 s':>8} {'it':>4} "
