@@ -10,14 +10,19 @@
 # closed-form fit acted). The adapting run keeps target batch-norm
 # statistics (target_bn=domain). Each run prints what it learned (weight movement, every loss
 # term's first and last epoch, the OT plan's mass).
-# Knobs (environment): DEMO_STEPS (source-only steps), DEMO_ADAPT_STEPS, DEMO_RUNS (output dir).
+# The budget: 2,880 steps from scratch and 480 fine-tuning, an evaluation (model selection on
+# source validation) every 240. Measured on 2 cores with the data already made: 2,400/400 steps
+# (an evaluation every 80) took 14.4 min, adaptlps target PQ_th 9.8; 2,880/480 (every 240) 14.1
+# min, PQ_th 10.3 (800/160: PQ_th 4.7). From a fresh clone, setup and data add about 4.2 min.
+# Knobs (environment): DEMO_STEPS (source-only steps), DEMO_ADAPT_STEPS, DEMO_EPOCH_STEPS (steps
+# between evaluations), DEMO_RUNS (output dir).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
 RUNS=${DEMO_RUNS:-runs/demo}
-STEPS=${DEMO_STEPS:-800}
-ADAPT_STEPS=${DEMO_ADAPT_STEPS:-160}
-EPOCH=${DEMO_EPOCH_STEPS:-80}
+STEPS=${DEMO_STEPS:-2880}
+ADAPT_STEPS=${DEMO_ADAPT_STEPS:-480}
+EPOCH=${DEMO_EPOCH_STEPS:-240}
 start=$(date +%s)
 stamp() { echo "== [$(( $(date +%s) - start )) s] $*"; }
 
