@@ -623,6 +623,8 @@ class _Relaxation:
         auto = omega == "auto"
         if not auto and not 0.0 < float(omega) < 2.0:
             raise ValueError(f"omega must be in (0, 2) or 'auto', got {omega!r}")
+        if not (first >= 3 and window >= 1):
+            raise ValueError(f"first must be >= 3 and window >= 1, got {first} and {window}")
         self.state = np.zeros(ot_cpu.RELAX_STATE)
         self.state[ot_cpu.RELAX_OMEGA] = 1.0 if auto else float(omega)
         self.state[ot_cpu.RELAX_BEST] = math.inf

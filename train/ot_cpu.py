@@ -422,9 +422,9 @@ def scale_plan(K, lu, lv, r0, r1):
 # --- the whole iteration, compiled -------------------------------------------------------------
 
 # The over-relaxation factor's state (see ot._Relaxation): a float64 array of these entries.
-RELAX_OMEGA, RELAX_BEST, RELAX_SAFE, RELAX_AUTO, RELAX_WINDOW, RELAX_CAP, RELAX_COUNT = range(7)
-RELAX_FIRST = 7
-RELAX_STATE = 8
+(RELAX_OMEGA, RELAX_BEST, RELAX_SAFE, RELAX_AUTO, RELAX_WINDOW, RELAX_CAP, RELAX_COUNT,
+ RELAX_FIRST) = range(8)  # fmt: skip
+RELAX_STATE = 8  # its length
 
 
 @numba.njit(cache=True, nogil=True)
