@@ -406,6 +406,36 @@ def test_pdc_lite_calibrates_on_target_images_never_their_labels(
     assert "range_image" in calibration and not calibration & {"semantic", "instance"}
 
 
+def test_pdc_reads_the_calibration_scans_once_when_they_fit_in_memory(
+    full_run, shards_dir, monkeypatch
+):
+    # PDC passes over the calibration scans once per batch-norm layer. Held in memory after the
+    # first pass they give the same statistics as reading the store every pass.
+    import adaptlps.train.evaluate as evaluate_module
+    from adaptlps.train.calibration import batch_norm_layers
+
+    reads, real_loader = [], evaluate_module.eval_loader
+
+    def counting_loader(*args, **kwargs):
+        reads.append(1)
+        return real_loader(*args, **kwargs)
+
+    monkeypatch.setattr(evaluate_module, "eval_loader", counting_loader)
+    path = f"{full_run[0].out_dir}/last.pt"
+    models, counts = {}, {}
+    for name, budget in (("cached", evaluate_module.CALIBRATION_CACHE_BYTES), ("streamed", 0)):
+        monkeypatch.setattr(evaluate_module, "CALIBRATION_CACHE_BYTES", budget)
+        reads.clear()
+        models[name] = load_for_evaluation(path, shards_dir, "pdc", "target").model
+        counts[name] = len(reads)
+    layers = len(batch_norm_layers(models["cached"]))
+    # One read to find the layers' order, then one per layer when streamed, one when cached.
+    assert layers > 2 and counts == {"cached": 2, "streamed": 1 + layers}
+    cached, streamed = models["cached"].state_dict(), models["streamed"].state_dict()
+    assert cached.keys() == streamed.keys()
+    assert all(torch.equal(cached[k], streamed[k]) for k in cached)
+
+
 def test_init_from_starts_a_fresh_run_from_a_trained_model(full_run, shards_dir, tmp_path):
     cfg, _ = full_run
     source = load_checkpoint(f"{cfg.out_dir}/last.pt")
