@@ -204,23 +204,24 @@ def calibrated(model, adapter, shards: ShardSet, cfg: TrainConfig, device, mode:
 
 # PDC reads the calibration scans once per batch-norm layer. Up to this many bytes of their
 # prepared batches (on the device, through IMN) stay in memory after the first pass, so that the
-# later passes skip the store and IMN: on the benchmark's 200 target scans (131 MB) a pass spent
-# 5.1 s reading them and 3.6 s in IMN against 1.4 s of forward up to the layer, over 29 layers.
-# Larger calibration sets are read and prepared again every pass.
+# later passes skip the store and IMN: on the quick benchmark's 200 target scans (131 MB) a pass
+# took 5.1 s to read them and run IMN (IMN 4.3 s of it) against 1.5 s of forward up to the
+# layer, over 29 layers; the PDC evaluation went from 175 to 46 s. Larger calibration sets are
+# read and prepared again every pass.
 CALIBRATION_CACHE_BYTES = 1 << 30
 
 
 class _PreparedBatches:
     """Target batches as the model sees them: on the device and through IMN (in eval mode).
 
-    Re-iterable. The first whole pass reads the store; if its batches fit in ``cache_bytes``
-    the later passes replay them (IMN in eval mode is a fixed map), else each pass reads and
-    prepares them again, so PDC's one pass per layer never holds more than that.
+    Re-iterable. The first whole pass reads the store; if its batches fit in
+    ``CALIBRATION_CACHE_BYTES`` the later passes replay them (IMN in eval mode is a fixed map),
+    else each pass reads and prepares them again, so PDC's one pass per layer never holds more
+    than that.
     """
 
-    def __init__(self, shards: ShardSet, adapter, cfg: TrainConfig, device, cache_bytes=None):
+    def __init__(self, shards: ShardSet, adapter, cfg: TrainConfig, device):
         self.shards, self.adapter, self.cfg, self.device = shards, adapter, cfg, device
-        self.cache_bytes = CALIBRATION_CACHE_BYTES if cache_bytes is None else cache_bytes
         self._cache: list[dict] | None = None
 
     def __len__(self) -> int:
@@ -248,7 +249,7 @@ class _PreparedBatches:
                         b["image"] = adapter.prepare_target(b["image"])
                 if kept is not None:
                     size += sum(v.numel() * v.element_size() for v in b.values())
-                    if size <= self.cache_bytes:
+                    if size <= CALIBRATION_CACHE_BYTES:
                         # Own copies of a loader worker's tensors: those live in shared
                         # memory, a file descriptor each, and thousands held would exhaust them.
                         b = {k: v.clone() if v.is_shared() else v for k, v in b.items()}

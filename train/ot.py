@@ -603,15 +603,15 @@ class _Relaxation:
     the over-relaxed rate then is omega - 1 (Thibault et al. 2017, "Overrelaxed Sinkhorn-Knopp").
     "auto" runs ``first`` plain steps, estimates q from the marginal error's decay over the last
     of them, and re-estimates it every ``window`` steps from the observed rate r of the relaxed
-    iteration (SOR's eigenvalue
-    relation (r + omega - 1)^2 = r omega^2 q). The factor only grows while the iteration is
-    under-relaxed (r > omega - 1). Any sign of divergence (the error 10x above its best) drops back
-    to plain steps, which converge from anywhere, so the fixed point is never at risk.
+    iteration (SOR's eigenvalue relation (r + omega - 1)^2 = r omega^2 q). The factor only
+    grows while the iteration is under-relaxed (r > omega - 1). Any sign of divergence (the
+    error 10x above its best) drops back to plain steps, which converge from anywhere, so the
+    fixed point is never at risk.
 
-    The first estimate after 4 steps rather than 12 (the first re-estimate point of a 6-step
-    window): on 960 problems (n = 256-2048, reg 0.01-0.2, reg_m 0.3-10, both reg_types, tol
-    1e-5 and 1e-4) 4-14% fewer iterations in all, fewer in 63% of them and more in 5-7% (by up
-    to 1.5x, once 4.6x; all at reg <= 0.02, where the error decays unevenly).
+    The first estimate after 4 steps rather than after 12 (as it was): on 960 problems
+    (n = 256-2048, reg 0.01-0.2, reg_m 0.3-10, both reg_types, tol 1e-5 and 1e-4) 4-14% fewer
+    iterations in all, fewer in 63% of them and more in 5-7% (by up to 1.5x, once 4.6x; all at
+    reg <= 0.02, where the error decays unevenly).
 
     The steps are ``ot_cpu.relax_update`` (compiled, so that the CPU solver's serial loop runs
     them too); this class holds their state.
@@ -633,14 +633,13 @@ class _Relaxation:
         self.state[ot_cpu.RELAX_CAP] = cap
         self.state[ot_cpu.RELAX_FIRST] = first
         self.history = np.zeros(max_iter + 1)
-        self._update = ot_cpu.relax_update
 
     @property
     def omega(self) -> float:
         return float(self.state[ot_cpu.RELAX_OMEGA])
 
     def update(self, err: float, tol: float) -> float:
-        return self._update(self.state, self.history, float(err), float(tol))
+        return ot_cpu.relax_update(self.state, self.history, float(err), float(tol))
 
 
 # --- the MS-FSOT loss -------------------------------------------------------------------------
