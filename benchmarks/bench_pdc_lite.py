@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from adaptlps.train.calibration import recalibrate_bn
-from adaptlps.train.data import ShardSet, find_stores, select_stores
+from adaptlps.train.data import ShardSet, calibration_set, find_stores, select_stores
 from adaptlps.train.evaluate import (
     _PreparedBatches,
     calibrated,
@@ -85,7 +85,8 @@ def analyse(path: str, shards_dir: str, quantile: float) -> dict:
         targets=False,
     )
     images = {"targets": False, "labels": False}
-    calibration = ShardSet(find_stores(cfg, shards_dir, "target", "train"), stats, space, **images)
+    target_train = find_stores(cfg, shards_dir, "target", "train")
+    calibration = calibration_set(target_train, stats, space, cfg)
     trained_on = ShardSet(select_stores(cfg, shards_dir).train, stats, space, **images)
     cut = float(np.quantile(_ranges(trained_on), quantile))
     pdc = calibrated(plain.model, plain.adapter, calibration, cfg, device)  # adaptlps-eval's

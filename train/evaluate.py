@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +23,14 @@ from adaptlps.train.adapt import build_adapter
 from adaptlps.train.calibration import recalibrate_bn
 from adaptlps.train.checkpoint import config_of, load_checkpoint, restore_module
 from adaptlps.train.config import TrainConfig, apply_overrides
-from adaptlps.train.data import DataStats, ShardSet, eval_loader, find_stores
+from adaptlps.train.data import (
+    DataStats,
+    ShardSet,
+    calibration_loader,
+    calibration_set,
+    eval_loader,
+    find_stores,
+)
 from adaptlps.train.distributed import device_of
 from adaptlps.train.metrics import PanopticEvaluator
 from adaptlps.train.model import autocast, build_model, memory_format
@@ -212,7 +218,10 @@ CALIBRATION_CACHE_BYTES = 1 << 30
 
 
 class _PreparedBatches:
-    """Target batches as the model sees them: on the device and through IMN (in eval mode).
+    """Calibration batches as the network saw its training scans: cropped and flipped.
+
+    As the run's training loader crops and flips (``data.calibration_loader``); on the device
+    and through IMN (in eval mode).
 
     Re-iterable. The first whole pass reads the store; if its batches fit in
     ``CALIBRATION_CACHE_BYTES`` the later passes replay them (IMN in eval mode is a fixed map),
@@ -225,7 +234,11 @@ class _PreparedBatches:
         self._cache: list[dict] | None = None
 
     def __len__(self) -> int:
-        return math.ceil(len(self.shards) / self.cfg.eval_batch_size)
+        return len(self._loader())
+
+    def _loader(self):
+        cfg = self.cfg
+        return calibration_loader(self.shards, cfg.eval_batch_size, cfg.workers, cfg.seed)
 
     def __iter__(self):
         if self._cache is not None:
@@ -238,7 +251,7 @@ class _PreparedBatches:
         try:
             if adapter is not None:
                 adapter.eval()
-            for batch in eval_loader(self.shards, self.cfg.eval_batch_size, self.cfg.workers):
+            for batch in self._loader():
                 b = {
                     k: v.to(self.device)
                     for k, v in batch["source"].items()
@@ -352,7 +365,7 @@ def load_for_evaluation(
     if calibration != "none":
         # The calibration scans' images only: their labels are never read.
         stores = find_stores(cfg, shards_dir, role, "train")
-        cal = ShardSet(stores, stats, space, targets=False, labels=False)
+        cal = calibration_set(stores, stats, space, cfg)
     mode = "first" if calibration == "pdc-lite" else "all"
     if role == "target":  # the run's target statistics and IMN apply to target scans only
         model = target_model(model, adapter, cal, cfg, device, mode)

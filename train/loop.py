@@ -37,6 +37,7 @@ from adaptlps.train.data import (
     DataStats,
     ShardSet,
     Stores,
+    calibration_set,
     compute_stats,
     eval_loader,
     select_stores,
@@ -370,11 +371,11 @@ def _run_data(cfg: TrainConfig, shards_dir, world: int, stats_dict: dict | None)
         for name, infos in (("source_val", stores.source_val), ("target_val", stores.target_val))
     }
     val_sets = {k: v for k, v in val_sets.items() if len(v)}
-    calibration_set = None
+    calibration = None
     if cfg.calibrates and "target_val" in val_sets:
         if not stores.target_train:
             raise DataError(shards_dir, "PDC-Lite recalibrates on target/train scans: none found")
-        calibration_set = ShardSet(stores.target_train, stats, space, labels=False)
+        calibration = calibration_set(stores.target_train, stats, space, cfg)
     split = cfg.selection[0]
     if split not in val_sets:
         raise DataError(
@@ -392,7 +393,7 @@ def _run_data(cfg: TrainConfig, shards_dir, world: int, stats_dict: dict | None)
             k: eval_loader(v, cfg.eval_batch_size, cfg.workers, persistent=True)
             for k, v in val_sets.items()
         },
-        calibration_set=calibration_set,
+        calibration_set=calibration,
         steps_per_epoch=steps_per_epoch,
         total_steps=cfg.steps or cfg.epochs * steps_per_epoch,
     )

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+import torch
 
 from adaptlps.shared.errors import ConfigError, DataError
 from adaptlps.shared.labels import CHALLENGE16
@@ -9,6 +10,8 @@ from adaptlps.train.data import (
     PairedDataset,
     RunSampler,
     ShardSet,
+    calibration_loader,
+    calibration_set,
     collate,
     compute_stats,
     from_local,
@@ -144,6 +147,49 @@ def test_normalisation_flip_and_crop(shards_dir):
         assert windows
         starts.add(windows[0])
     assert len(starts) > 1
+
+
+def test_calibration_batches_are_the_training_crops_of_every_scan(shards_dir):
+    # Batch norm is recalibrated on the population the network was trained on: the run's crops
+    # and flips of every scan, about one scan's width of crops per scan, fixed by the seed.
+    cfg = TrainConfig(crop_width=100)
+    stores = select_stores(cfg, shards_dir)
+    stats = compute_stats(stores.train, stores.space)
+    cal = calibration_set(stores.train, stats, stores.space, cfg)
+    full = ShardSet(stores.train, stats, stores.space)
+    n, W = len(cal), full.width
+    assert W == 256 and n >= 2
+
+    def views(seed):
+        loader = calibration_loader(cal, 3, 0, seed)
+        return [b["source"] for b in loader]
+
+    batches = views(7)
+    index = np.concatenate([b["index"].numpy() for b in batches])
+    # ceil(256 / 100) = 3 crops of each scan, 100 columns wide, and no labels read
+    assert sorted(index.tolist()) == sorted(list(range(n)) * 3)
+    assert all(b["image"].shape[-1] == 100 and "semantic" not in b for b in batches)
+    again = views(7)
+    assert all(torch.equal(a["image"], b["image"]) for a, b in zip(batches, again, strict=True))
+    other = views(8)
+    assert not all(torch.equal(a["image"], b["image"]) for a, b in zip(batches, other, strict=True))
+    # each view is a window of the scan, some of them mirrored
+    images = np.concatenate([b["image"].numpy() for b in batches])
+    mirrored = 0
+    for k in range(len(index)):
+        whole = full.load(int(index[k]))["image"][4]  # intensity: the same under a flip
+        crop = images[k, 4]
+        fits = [c0 for c0 in range(W - 100 + 1) if np.array_equal(whole[:, c0 : c0 + 100], crop)]
+        flipped = whole[:, ::-1]
+        back = [c0 for c0 in range(W - 100 + 1) if np.array_equal(flipped[:, c0 : c0 + 100], crop)]
+        assert fits or back
+        mirrored += bool(back) and not fits
+    assert 0 < mirrored < len(index)
+    # without crops (crop_width >= the width): one whole view of each scan
+    whole_cfg = TrainConfig(crop_width=10_000)
+    whole = calibration_set(stores.train, stats, stores.space, whole_cfg)
+    sizes = [b["source"]["image"].shape for b in calibration_loader(whole, 4, 0, 0)]
+    assert sum(s[0] for s in sizes) == n and all(s[-1] == W for s in sizes)
 
 
 def test_a_store_held_in_memory_gives_the_scans_read_from_zarr(shards_dir, monkeypatch):

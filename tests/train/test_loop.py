@@ -378,6 +378,7 @@ def test_pdc_lite_calibrates_on_target_images_never_their_labels(
     class Array:  # an array of a store that records each read of its values
         def __init__(self, array, path, name):
             self.array, self.where, self.nbytes = array, (path, name), array.nbytes
+            self.shape = array.shape
 
         def __getitem__(self, index):
             read.append(self.where)
@@ -414,13 +415,13 @@ def test_pdc_reads_the_calibration_scans_once_when_they_fit_in_memory(
     import adaptlps.train.evaluate as evaluate_module
     from adaptlps.train.calibration import batch_norm_layers
 
-    reads, real_loader = [], evaluate_module.eval_loader
+    reads, real_loader = [], evaluate_module.calibration_loader
 
     def counting_loader(*args, **kwargs):
         reads.append(1)
         return real_loader(*args, **kwargs)
 
-    monkeypatch.setattr(evaluate_module, "eval_loader", counting_loader)
+    monkeypatch.setattr(evaluate_module, "calibration_loader", counting_loader)
     path = f"{full_run[0].out_dir}/last.pt"
     models, counts = {}, {}
     for name, budget in (("cached", evaluate_module.CALIBRATION_CACHE_BYTES), ("streamed", 0)):
