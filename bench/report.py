@@ -169,9 +169,12 @@ def _pdc_lite_section(plan: Plan, lookup, shards_dir: Path) -> list[str]:
     return [
         "## PDC-Lite and the input statistics",
         "",
-        "PDC-Lite replaces the first batch norm's source statistics with the target's. The "
-        "table sets its effect on PQ beside the inputs that layer sees: virtual training scans "
-        "against real target validation scans (20 scans each; means over pixels with a return).",
+        "PDC-Lite replaces the first batch norm's source statistics with the target's, taken "
+        "over the target training scans cropped and flipped as the run's training crops and "
+        "flips its scans (`data.calibration_loader`: a crop that does not wrap around holds the "
+        "columns behind the sensor less often than whole scans do). The table sets its effect "
+        "on PQ beside the inputs that layer sees: virtual training scans against real target "
+        "validation scans (20 scans each; means over pixels with a return).",
         "",
         "| pair | returns | range (m) | z (m) | intensity | PQ no adaptation: without -> with "
         "PDC-Lite | PQ AdaptLPS: without -> with PDC-Lite | control, virtual val: no "
