@@ -13,7 +13,8 @@
 # The budget: 2,880 steps from scratch and 480 fine-tuning, an evaluation (model selection on
 # source validation) every 240. Measured on 2 cores with the data already made: 2,400/400 steps
 # (an evaluation every 80) took 14.4 min, adaptlps target PQ_th 9.8; 2,880/480 (every 240) 14.1
-# min, PQ_th 10.3 (800/160: PQ_th 4.7). From a fresh clone, setup and data add about 4.2 min.
+# min, PQ_th 10.3 (800/160: PQ_th 4.7); with PDC-Lite calibrated on training crops (c42be25)
+# the 2,880/480 model scores PQ 21.0, PQ_th 10.2. From a fresh clone, setup and data add 4.2 min.
 # Knobs (environment): DEMO_STEPS (source-only steps), DEMO_ADAPT_STEPS, DEMO_EPOCH_STEPS (steps
 # between evaluations), DEMO_RUNS (output dir).
 set -euo pipefail
