@@ -592,13 +592,12 @@ def target_training_set(
 def calibration_set(
     infos: Sequence[ShardInfo], stats: DataStats, space: LabelSpace, cfg: TrainConfig
 ) -> ShardSet:
-    """The scans a run's batch norm is recalibrated on (PDC-Lite, PDC): their images only.
+    """The scans a run's batch norm is recalibrated on (PDC-Lite, PDC), of any role.
 
-    Crops and flips as ``training_set``'s, which ``calibration_loader`` applies.
+    Read as an adapting run reads its target scans (``target_training_set``): images only, the
+    run's crops and flips, which ``calibration_loader`` applies.
     """
-    return ShardSet(
-        infos, stats, space, crop_width=cfg.crop_width, flip=cfg.flip, targets=False, labels=False
-    )
+    return target_training_set(infos, stats, space, cfg)
 
 
 def _read(group: zarr.Group, name: str, index, where: Path, dtype=None) -> np.ndarray:
@@ -806,7 +805,7 @@ def calibration_loader(
     around holds the columns near the image's ends (behind the sensor) less often than the
     middle ones, so whole scans weight the view behind the car more than training did, and
     recalibrating on them moved PQ by 0.8-1.3 points on the very scans the model was trained
-    on (crops: 0.3 at most).
+    on (crops: 0.7 at most, over the benchmark's six first-seed models).
     """
     W = shards.width
     views = -(-W // shards.crop_width) if 0 < shards.crop_width < W else 1

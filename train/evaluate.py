@@ -212,8 +212,9 @@ def calibrated(model, adapter, shards: ShardSet, cfg: TrainConfig, device, mode:
 # prepared batches (on the device, through IMN) stay in memory after the first pass, so that the
 # later passes skip the store and IMN: on the quick benchmark's 200 target scans (131 MB) a pass
 # took 5.1 s to read them and run IMN (IMN 4.3 s of it) against 1.5 s of forward up to the
-# layer, over 29 layers; the PDC evaluation went from 175 to 46 s. Larger calibration sets are
-# read and prepared again every pass.
+# layer, over 29 layers; the PDC evaluation went from 175 to 46 s (whole scans then; the
+# training crops of ``calibration_loader`` hold as many bytes in twice as many batches, and the
+# evaluation took 84.5 s). Larger calibration sets are read and prepared again every pass.
 CALIBRATION_CACHE_BYTES = 1 << 30
 
 
