@@ -23,7 +23,7 @@ from adaptlps.shared.errors import DataError
 from adaptlps.shared.jsonio import write_json
 from adaptlps.shared.labels import CHALLENGE16
 
-__all__ = ["write_report"]
+__all__ = ["calibration_evaluations", "write_report"]
 
 
 def _read_json(path: Path):
@@ -314,14 +314,43 @@ def _virtual_rates(plan: Plan, timings: dict, stores: list) -> list[str]:
     ]
 
 
-def _calibration_times(runs_dir: Path, timings: dict) -> list[str]:
-    rows = []
-    base = timings.get("extra/calibration-none", {}).get("seconds")
-    for c in ("none", "pdc-lite", "pdc"):
-        m = _read_json(runs_dir / "extra" / f"calibration-{c}.json")
-        t = timings.get(f"extra/calibration-{c}", {}).get("seconds")
-        if m is None or t is None:
+def calibration_evaluations(plan: Plan, runs_dir: Path) -> dict[str, tuple[dict, str]]:
+    """The main pair's first-seed AdaptLPS run's own target evaluations, by calibration.
+
+    Its ``target`` (calibrated as the run did, PDC-Lite) and ``target-no-calibration``
+    evaluations are the timing table's "pdc-lite" and "none" rows: the same checkpoint, scans
+    and settings as a separate evaluation would be, so the runner runs only PDC besides them.
+
+    Returns:
+        calibration -> (its metrics JSON, its timings key), for the evaluations written so far
+        (the calibration is the one the JSON says it ran with).
+    """
+    cfg = plan.config
+    name = f"{cfg.main_pair.name}/adaptlps/s{cfg.seeds[0]}"
+    try:
+        run = plan.run(name)
+    except KeyError:
+        return {}
+    out: dict[str, tuple[dict, str]] = {}
+    for ev in run.evals:
+        m = _read_json(runs_dir / name / f"eval-{ev.name}.json")
+        if m is None or ev.role != "target" or ev.dataset != cfg.main_pair.target:
             continue
+        out.setdefault(m.get("calibration", ev.calibration), (m, f"eval/{name}/{ev.name}"))
+    return out
+
+
+def _calibration_times(plan: Plan, runs_dir: Path, timings: dict) -> list[str]:
+    own = calibration_evaluations(plan, runs_dir)
+    found = {}
+    for c in ("none", "pdc-lite", "pdc"):
+        m, key = own.get(c) or (_read_json(runs_dir / "extra" / f"calibration-{c}.json"), "")
+        t = timings.get(key or f"extra/calibration-{c}", {}).get("seconds")
+        if m is not None and t is not None:
+            found[c] = (m, t)
+    base = found.get("none", (None, None))[1]
+    rows = []
+    for c, (m, t) in found.items():
         extra = "" if c == "none" or base is None else f"{t - base:.1f} s"
         rows.append(f"| {c} | {100 * m['metrics']['PQ']:.1f} | {t:.1f} s | {extra} |")
     if not rows:
@@ -677,7 +706,7 @@ def write_report(
     rates = _virtual_rates(plan, timings, stores)
     if rates:
         L += ["Preprocessing, as measured by the session that computed it:", "", *rates, ""]
-    cal = _calibration_times(runs_dir, timings)
+    cal = _calibration_times(plan, runs_dir, timings)
     if cal:
         L += [f"PDC against PDC-Lite on {cfg.main_pair.name}'s AdaptLPS model:", "", *cal, ""]
     steps = _step_times(plan, runs_dir)

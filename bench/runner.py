@@ -31,6 +31,7 @@ from pathlib import Path
 from statistics import median
 
 from adaptlps.bench.plan import ADAPTING, Plan, Run, train_args
+from adaptlps.bench.report import calibration_evaluations
 from adaptlps.shared.errors import AdaptLPSError
 
 __all__ = ["Runner", "kept_checkpoints"]
@@ -304,11 +305,13 @@ class Runner:
             )
             self._timed("extra/fidelity", seconds)
         seed = self.plan.config.seeds[0]
-        # PDC and PDC-Lite on the main pair's AdaptLPS model: the same evaluation three times.
+        # PDC against PDC-Lite on the main pair's AdaptLPS model: the run's own evaluations are
+        # its none and PDC-Lite rows (report.calibration_evaluations), so only PDC runs here.
         adapt = self.plan.run(f"{main.name}/adaptlps/s{seed}")
+        own = calibration_evaluations(self.plan, self.runs_dir)
         for calibration in ("none", "pdc-lite", "pdc"):
             path = extra / f"calibration-{calibration}.json"
-            if path.exists():
+            if path.exists() or calibration in own:
                 continue
             self._say(f"calibration {calibration} on {adapt.name}")
             args = [

@@ -30,12 +30,7 @@ import torch
 
 from adaptlps.train.calibration import recalibrate_bn
 from adaptlps.train.data import ShardSet, calibration_set, find_stores, select_stores
-from adaptlps.train.evaluate import (
-    _PreparedBatches,
-    calibrated,
-    evaluate,
-    load_for_evaluation,
-)
+from adaptlps.train.evaluate import _PreparedBatches, evaluate, load_for_evaluation
 
 RANGE = 0  # the range channel of the network's input image
 
@@ -59,11 +54,10 @@ class _NearBatches:
         return len(self.batches)
 
     def __iter__(self):
-        for b in self.batches:
+        for b in self.batches:  # new dicts: the batches may be kept for another pass
             image = b["image"]
             far = image[:, RANGE : RANGE + 1] > self.cut
-            b["image"] = torch.where(far, torch.zeros_like(image), image)
-            yield b
+            yield {**b, "image": torch.where(far, torch.zeros_like(image), image)}
 
 
 def _ranges(shards: ShardSet, count: int = 40) -> np.ndarray:
@@ -89,10 +83,11 @@ def analyse(path: str, shards_dir: str, quantile: float) -> dict:
     calibration = calibration_set(target_train, stats, space, cfg)
     trained_on = ShardSet(select_stores(cfg, shards_dir).train, stats, space, **images)
     cut = float(np.quantile(_ranges(trained_on), quantile))
-    pdc = calibrated(plain.model, plain.adapter, calibration, cfg, device)  # adaptlps-eval's
-    near = copy.deepcopy(plain.model)
+    # adaptlps-eval's PDC-Lite (``calibrated``), and the same without the far returns, from one
+    # read of the calibration scans: the first pass keeps the prepared batches for the second.
     batches = _PreparedBatches(calibration, plain.adapter, cfg, device)
-    recalibrate_bn(near, _NearBatches(batches, cut), mode="first")
+    pdc = recalibrate_bn(copy.deepcopy(plain.model), batches, mode="first").eval()
+    near = recalibrate_bn(copy.deepcopy(plain.model), _NearBatches(batches, cut), mode="first")
     models = {
         "none": plain.model,
         "pdc-lite": pdc,

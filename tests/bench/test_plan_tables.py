@@ -253,3 +253,43 @@ def test_pdc_lite_taken_apart_from_its_benchmark(tmp_path):
     )
     assert "raises PQ over PDC-Lite's by 1 or more on: `a-to-b/source-only/s0`;" in text
     assert "lowers it by 1 or more on: `a-to-b/adaptlps/s0`." in text
+
+
+def test_calibration_timings_read_the_runs_own_evaluations(full, tmp_path):
+    # The timing table's "none" and "pdc-lite" rows are the AdaptLPS run's own evaluations
+    # (the runner no longer repeats them); only PDC comes from the extra measurement.
+    from adaptlps.bench.report import _calibration_times, calibration_evaluations
+
+    cfg = full.config
+    name = f"{cfg.main_pair.name}/adaptlps/s{cfg.seeds[0]}"
+    run_dir = tmp_path / name
+    run_dir.mkdir(parents=True)
+    (tmp_path / "extra").mkdir()
+    assert calibration_evaluations(full, tmp_path) == {}
+    assert _calibration_times(full, tmp_path, {}) == []
+
+    def write(path, calibration, pq):
+        path.write_text(json.dumps({"calibration": calibration, "metrics": {"PQ": pq}}))
+
+    write(run_dir / "eval-target.json", "pdc-lite", 0.204)
+    write(run_dir / "eval-target-no-calibration.json", "none", 0.203)
+    write(run_dir / "eval-virtual-pdc-lite.json", "pdc-lite", 0.9)  # the control: not a row
+    write(tmp_path / "extra" / "calibration-pdc.json", "pdc", 0.202)
+    write(tmp_path / "extra" / "calibration-none.json", "none", 0.5)  # stale: the run's wins
+    own = calibration_evaluations(full, tmp_path)
+    assert {c: key for c, (_m, key) in own.items()} == {
+        "pdc-lite": f"eval/{name}/target",
+        "none": f"eval/{name}/target-no-calibration",
+    }
+    timings = {
+        f"eval/{name}/target": {"seconds": 12.4},
+        f"eval/{name}/target-no-calibration": {"seconds": 5.1},
+        "extra/calibration-none": {"seconds": 99.0},
+        "extra/calibration-pdc": {"seconds": 70.3},
+    }
+    rows = _calibration_times(full, tmp_path, timings)
+    assert rows[2:] == [
+        "| none | 20.3 | 5.1 s |  |",
+        "| pdc-lite | 20.4 | 12.4 s | 7.3 s |",
+        "| pdc | 20.2 | 70.3 s | 65.2 s |",
+    ]
