@@ -23,7 +23,7 @@ from adaptlps.shared.errors import DataError
 from adaptlps.shared.jsonio import write_json
 from adaptlps.shared.labels import CHALLENGE16
 
-__all__ = ["calibration_evaluations", "write_report"]
+__all__ = ["calibration_evaluations", "slowed_runs", "write_report"]
 
 
 def _read_json(path: Path):
@@ -283,6 +283,33 @@ def _step_times(plan: Plan, runs_dir: Path) -> dict[str, float]:
     return out
 
 
+SLOW_EPOCH = 1.5  # an epoch this many times its run's median time per step ran on a busy machine
+
+
+def slowed_runs(plan: Plan, runs_dir: Path) -> dict[str, float]:
+    """Runs with epochs that ran slow, and the seconds those epochs took beyond their run's pace.
+
+    An epoch's pace is its wall time (training and evaluation) per step; one over ``SLOW_EPOCH``
+    times its run's median pace was slowed by other work on the machine (two torch processes on
+    few cores slow each other several times over). Only runs of 3 or more epochs are judged.
+
+    Returns:
+        run name -> seconds its slow epochs took beyond the median pace.
+    """
+    out = {}
+    for run in plan.runs:
+        recs = _records(runs_dir / run.name / "metrics.jsonl")
+        steps = np.diff([0] + [r.get("step", 0) for r in recs])
+        times = np.array([r.get("time_s", math.nan) for r in recs], float)
+        if len(recs) < 3 or (steps <= 0).any() or not np.isfinite(times).all():
+            continue
+        pace = np.median(times / steps)
+        slow = times > SLOW_EPOCH * pace * steps
+        if slow.any():
+            out[run.name] = float((times[slow] - pace * steps[slow]).sum())
+    return out
+
+
 def _virtual_rates(plan: Plan, timings: dict, stores: list) -> list[str]:
     lines = []
     for pair, _ in plan.preprocessing():
@@ -312,6 +339,20 @@ def _virtual_rates(plan: Plan, timings: dict, stores: list) -> list[str]:
         "|---|---:|---:|---:|---|",
         *lines,
     ]
+
+
+def _load_note(plan: Plan, runs_dir: Path) -> str:
+    slowed = slowed_runs(plan, runs_dir)
+    if not slowed:
+        return (
+            f"; no run's epoch took over {SLOW_EPOCH}x its run's median time per step (no sign "
+            "of other work on the machine)"
+        )
+    names = ", ".join(f"`{n}`" for n in slowed)
+    return (
+        f"; epochs over {SLOW_EPOCH}x their run's median time per step (the machine busy with "
+        f"other work) add about {sum(slowed.values()) / 60:.1f} min of it, in {names}"
+    )
 
 
 def calibration_evaluations(plan: Plan, runs_dir: Path) -> dict[str, tuple[dict, str]]:
@@ -580,7 +621,7 @@ def write_report(
         f"- **Machine:** {_machine()}.",
         f"- **Run time:** {total / 60:.1f} min, the sum of its steps (data, preprocessing, "
         f"{len(plan.runs) - len(missing)} of {len(plan.runs)} training runs and their "
-        f"evaluations, measurements){resumed}.",
+        f"evaluations, measurements){resumed}{_load_note(plan, runs_dir)}.",
         f"- **Seeds:** {list(cfg.seeds)} on {cfg.main_pair.name}; seed {cfg.seeds[0]} elsewhere.",
         f"- **Scale:** {cfg.source_steps} steps for models trained from scratch, "
         f"{cfg.adapt_steps} steps of fine-tuning for the adapting methods (from the source-only "

@@ -293,3 +293,30 @@ def test_calibration_timings_read_the_runs_own_evaluations(full, tmp_path):
         "| pdc-lite | 20.4 | 12.4 s | 7.3 s |",
         "| pdc | 20.2 | 70.3 s | 65.2 s |",
     ]
+
+
+def test_slow_epochs_are_found_and_their_excess_counted(full, tmp_path):
+    from adaptlps.bench.report import _load_note, slowed_runs
+
+    def write(name, epochs):  # (steps in the epoch, seconds)
+        d = tmp_path / name
+        d.mkdir(parents=True)
+        step, lines = 0, []
+        for n, t in epochs:
+            step += n
+            lines.append(json.dumps({"epoch": len(lines) + 1, "step": step, "time_s": t}))
+        (d / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+
+    cfg = full.config
+    quiet = f"{cfg.main_pair.name}/source-only/s{cfg.seeds[0]}"
+    write(quiet, [(200, 40.0), (200, 44.0), (200, 41.0), (100, 21.0)])
+    assert slowed_runs(full, tmp_path) == {}
+    assert "no sign of other work" in _load_note(full, tmp_path)
+    busy = next(r.name for r in full.runs if r.name.endswith("/oracle"))
+    # median pace 0.2 s a step: the 300 s epoch is slow (260 s beyond it), 25 s for 100 steps
+    # (1.25x) is not
+    write(busy, [(200, 40.0), (200, 300.0), (200, 40.0), (100, 25.0), (100, 20.0)])
+    assert slowed_runs(full, tmp_path) == {busy: pytest.approx(260.0)}
+    assert f"add about 4.3 min of it, in `{busy}`" in _load_note(full, tmp_path)
+    write("kitti-to-nuscenes/gca/s0", [(200, 900.0)])  # one epoch: not judged
+    assert list(slowed_runs(full, tmp_path)) == [busy]
