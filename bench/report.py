@@ -671,7 +671,9 @@ def write_report(
         "## Table I: PQ without adaptation, in-domain and cross-domain",
         "",
         "Each source trained on its own scans at its own resolution, tested on its own validation "
-        "scans and on each target's.",
+        "scans and on each target's. The in-domain value is read on the validation scans that "
+        "also selected the model's epoch (model selection on source-validation PQ), as the "
+        "paper reports on its validation splits: it is the best epoch's, so slightly optimistic.",
         "",
         tables.table1(plan, lookup),
         "",
