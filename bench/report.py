@@ -374,10 +374,11 @@ def calibration_evaluations(plan: Plan, runs_dir: Path) -> dict[str, tuple[dict,
         return {}
     out: dict[str, tuple[dict, str]] = {}
     for ev in run.evals:
-        m = _read_json(runs_dir / name / f"eval-{ev.name}.json")
-        if m is None or ev.role != "target" or ev.dataset != cfg.main_pair.target:
+        if ev.role != "target" or ev.dataset != cfg.main_pair.target:
             continue
-        out.setdefault(m.get("calibration", ev.calibration), (m, f"eval/{name}/{ev.name}"))
+        m = _read_json(runs_dir / name / f"eval-{ev.name}.json")
+        if m is not None:
+            out.setdefault(m.get("calibration", ev.calibration), (m, f"eval/{name}/{ev.name}"))
     return out
 
 
@@ -385,8 +386,12 @@ def _calibration_times(plan: Plan, runs_dir: Path, timings: dict) -> list[str]:
     own = calibration_evaluations(plan, runs_dir)
     found = {}
     for c in ("none", "pdc-lite", "pdc"):
-        m, key = own.get(c) or (_read_json(runs_dir / "extra" / f"calibration-{c}.json"), "")
-        t = timings.get(key or f"extra/calibration-{c}", {}).get("seconds")
+        if c in own:
+            m, key = own[c]
+        else:
+            key = f"extra/calibration-{c}"
+            m = _read_json(runs_dir / "extra" / f"calibration-{c}.json")
+        t = timings.get(key, {}).get("seconds")
         if m is not None and t is not None:
             found[c] = (m, t)
     base = found.get("none", (None, None))[1]

@@ -28,9 +28,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from adaptlps.train.calibration import recalibrate_bn
 from adaptlps.train.data import ShardSet, calibration_set, find_stores, select_stores
-from adaptlps.train.evaluate import _PreparedBatches, evaluate, load_for_evaluation
+from adaptlps.train.evaluate import (
+    _PreparedBatches,
+    calibrated,
+    evaluate,
+    load_for_evaluation,
+)
 
 RANGE = 0  # the range channel of the network's input image
 
@@ -83,17 +87,19 @@ def analyse(path: str, shards_dir: str, quantile: float) -> dict:
     calibration = calibration_set(target_train, stats, space, cfg)
     trained_on = ShardSet(select_stores(cfg, shards_dir).train, stats, space, **images)
     cut = float(np.quantile(_ranges(trained_on), quantile))
-    # adaptlps-eval's PDC-Lite (``calibrated``), and the same without the far returns, from one
-    # read of the calibration scans: the first pass keeps the prepared batches for the second.
+    # adaptlps-eval's PDC-Lite, and the same without the far returns, from one read of the
+    # calibration scans: the first pass keeps the prepared batches for the second.
     batches = _PreparedBatches(calibration, plain.adapter, cfg, device)
-    pdc = recalibrate_bn(copy.deepcopy(plain.model), batches, mode="first").eval()
-    near = recalibrate_bn(copy.deepcopy(plain.model), _NearBatches(batches, cut), mode="first")
+    pdc = calibrated(plain.model, plain.adapter, calibration, cfg, device, batches=batches)
+    near = calibrated(
+        plain.model, plain.adapter, calibration, cfg, device, batches=_NearBatches(batches, cut)
+    )
     models = {
         "none": plain.model,
         "pdc-lite": pdc,
         "pdc-lite mean only": _with_first_bn(plain.model, pdc, plain.model),
         "pdc-lite variance only": _with_first_bn(plain.model, plain.model, pdc),
-        "pdc-lite without far returns": near.eval(),
+        "pdc-lite without far returns": near,
     }
     pq = {}
     for name, model in models.items():

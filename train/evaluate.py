@@ -201,10 +201,18 @@ def target_model(model, adapter, calibration_set, cfg: TrainConfig, device, mode
     return model
 
 
-def calibrated(model, adapter, shards: ShardSet, cfg: TrainConfig, device, mode: str = "first"):
-    """A copy of the model whose batch norm is recalibrated on target scans (PDC-Lite / PDC)."""
+def calibrated(
+    model, adapter, shards: ShardSet, cfg: TrainConfig, device, mode: str = "first", batches=None
+):
+    """A copy of the model whose batch norm is recalibrated on target scans (PDC-Lite / PDC).
+
+    ``batches``: the calibration batches, if already made (a ``_PreparedBatches`` that has made
+    its pass replays them); default: ``shards``' as ``_PreparedBatches`` prepares them.
+    """
     out = copy.deepcopy(model)
-    recalibrate_bn(out, _PreparedBatches(shards, adapter, cfg, device), mode=mode)
+    if batches is None:
+        batches = _PreparedBatches(shards, adapter, cfg, device)
+    recalibrate_bn(out, batches, mode=mode)
     return out.eval()
 
 
