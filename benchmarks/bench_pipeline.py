@@ -31,6 +31,14 @@
         the per-stage list leaves out, the planning, two processes sharing the caches) is not
         broken down here.
 
+        Ray casting with Embree called directly (``[raycast] backend = "embree"``, the default
+        since 2026-12-23) against Open3D, five runs of each interleaved on one machine whose
+        speed drifted by 30% between runs (2 cores; a short script of ours shared them during one
+        of the embree runs): best 7.33 ->
+        8.23 virtual scans/s, 240 -> 211 CPU-ms a virtual scan (medians 6.51 -> 7.18 and 273 ->
+        244); peak of all processes 2.11-2.21 -> 1.92-1.97 GB. (``--backend open3d`` runs the
+        old one.)
+
     python benchmarks/bench_pipeline.py throughput --frames 4500 --skip-stage-cpu
         The same end to end on a KITTI-00-length sequence of the synthetic world: the peak of
         all processes at once is what a 2-worker ``virtual-scans`` needs (target <= 12 GB).
@@ -98,8 +106,11 @@ def peak_rss_mb(who=resource.RUSAGE_SELF) -> float:
 # --- throughput ----------------------------------------------------------------------------------
 
 
-def bench_config(root: Path, out: Path, workers: int, chunk: int) -> Path:
+def bench_config(
+    root: Path, out: Path, workers: int, chunk: int, backend: str | None = None
+) -> Path:
     path = out / "pipelines.toml"
+    raycast = f'[raycast]\nbackend = "{backend}"' if backend else ""
     path.write_text(
         f"""
 default_pair = "kitti-to-nuscenes"
@@ -121,6 +132,7 @@ split = {{ train = "all" }}
 [pairs.kitti-to-nuscenes]
 source = "kitti"
 target = "nuscenes"
+{raycast}
 """
     )
     return path
@@ -164,7 +176,7 @@ def throughput(args) -> dict:
     ensure_data(root, args.frames, args.target_frames)
     out = Path(tempfile.mkdtemp(prefix="adaptlps-bench-"))
     try:
-        cfg = load_config(bench_config(root, out, args.workers, args.chunk))
+        cfg = load_config(bench_config(root, out, args.workers, args.chunk, args.backend))
         cpu0 = cpu_seconds()
         t0 = time.perf_counter()
         with TreeRss() as tree, make_executor(cfg.run.workers) as ex:
@@ -175,6 +187,7 @@ def throughput(args) -> dict:
         result = {
             "scans": args.frames,
             "workers": args.workers,
+            "backend": cfg.pair().stages.raycast.backend,
             "total_s": total,
             "virtual_scans_per_s": args.frames / total,
             # The machine is shared: CPU seconds (all processes) are what the run cost, and
@@ -573,6 +586,7 @@ def main() -> None:
     t.add_argument("--target-frames", type=int, default=20)
     t.add_argument("--workers", type=int, default=2)
     t.add_argument("--chunk", type=int, default=25)
+    t.add_argument("--backend", default=None, help="[raycast] backend (default: the code's)")
     t.add_argument(
         "--skip-stage-cpu", action="store_true", help="only the run (e.g. --frames 4500 for memory)"
     )

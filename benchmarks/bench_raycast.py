@@ -1,5 +1,5 @@
-"""Ray casting: embreex vs Open3D's RaycastingScene on the same surfel scene, and the raycast
-stage against raw Embree.
+"""Ray casting: Embree called directly, Open3D's RaycastingScene and embreex on the same surfel
+scene, and the raycast stage against raw Embree.
 
     python benchmarks/bench_raycast.py [--frames 60] [--scans 40]
 
@@ -12,6 +12,12 @@ Measured, single-threaded (the pipeline runs one process per core):
 - raw throughput: rays/s of one cast of all rays of a scan, labels ignored;
 - the stage: ``raycast_scan`` per scan (static scene + the scan's dynamic meshes, nearest hit,
   labels and surface intensity) in rays/s, against raw Embree on the same scene.
+
+The direct backend (``"embree"``) builds its BVH at construction: its mesh_s holds it.
+
+Measured (2 cores, nothing else running; best of 3, 40 scans of 32,768 rays, 3.27 M triangles):
+scene build 0.81 s embree, 1.97 s Open3D (0.19 + 1.78 for its BVH), 5.22 s embreex (4.45 of it
+copying); raw 3.04, 2.51 and 2.60 M rays/s; the stage 47.7, 38.6 and 33.8 scans/s.
 """
 
 from __future__ import annotations
@@ -28,6 +34,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_pipeline import REPO, bench_config, ensure_data  # noqa: E402
+
+BACKENDS = ("embree", "open3d", "embreex")
 
 
 def main() -> None:
@@ -91,11 +99,11 @@ def main() -> None:
             "rays_per_scan": int(len(dirs0)),
             "scans": len(picks),
         }
-        scenes, result_b = {}, {b: {} for b in ("open3d", "embreex")}
+        scenes, result_b = {}, {b: {} for b in BACKENDS}
         # Every measurement is repeated, the backends interleaved, and the best kept: the
         # machine is shared and single runs vary by 2x.
         for _ in range(args.repeats):
-            for backend in ("open3d", "embreex"):
+            for backend in BACKENDS:
                 t0 = time.perf_counter()
                 scene = raycast.build_scene(V, F, backend)
                 t1 = time.perf_counter()
@@ -119,7 +127,7 @@ def main() -> None:
             result_b["embreex"]["raw_run_rays_per_s"] = max(
                 result_b["embreex"].get("raw_run_rays_per_s", 0), n_rays / raw
             )
-            for backend in ("open3d", "embreex"):
+            for backend in BACKENDS:
                 r = result_b[backend]
                 c = time.perf_counter()
                 hits = 0
@@ -148,7 +156,7 @@ def main() -> None:
             r["build_s"] = r["mesh_s"] + r["bvh_s"]
             result[backend] = r
         fastest = max(
-            ("open3d", "embreex"),
+            BACKENDS,
             key=lambda b: (
                 len(ray_sets)
                 / (result[b]["build_s"] + len(ray_sets) * len(dirs0) / result[b]["raw_rays_per_s"])

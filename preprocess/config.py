@@ -229,7 +229,8 @@ class RaycastConfig:
     """Ray casting of the target sensor into the static map (surfels) and dynamic meshes.
 
     Attributes:
-        backend: "open3d" (RaycastingScene, Embree inside) or "embreex"; same results.
+        backend: "embree" (Embree called directly, the fastest), "open3d" (its
+            RaycastingScene) or "embreex"; the same hits up to ties between coincident surfels.
         surfel_shape: "square" (two triangles) or "triangle" (one: half the scene build).
         target_height_m: the virtual sensor's mounting height above the road: "estimated" (from
             the target dataset's pose stage), "sensor" (the sensor's nominal mounting height) or
@@ -255,7 +256,7 @@ class RaycastConfig:
         seed: the return model's draws; scan ``frame`` uses ``(seed, frame)``.
     """
 
-    backend: str = "open3d"
+    backend: str = "embree"
     surfel_shape: str = "square"
     target_height_m: float | str = "estimated"
     target_tilt: str = "estimated"
@@ -271,7 +272,7 @@ class RaycastConfig:
     seed: int = 0
 
     def __post_init__(self):
-        _choice("raycast", "backend", self.backend, ("open3d", "embreex"))
+        _choice("raycast", "backend", self.backend, ("embree", "open3d", "embreex"))
         _choice("raycast", "return_model", self.return_model, RETURN_MODELS)
         _positive(
             "raycast",

@@ -19,9 +19,10 @@ maximum range of that square (built once per process, LRU-cached). One scene per
 ~10x faster than one per tile (a ray would enter several tiles' bounding boxes and pay a cast
 in each).
 
-Two backends give the same hits: Open3D's RaycastingScene and embreex (both Embree);
-benchmarks/bench_raycast.py compares them (Open3D builds scenes far faster: embreex copies
-vertices element by element in Python).
+Three backends give the same hits (up to ties between coincident surfels), all Embree:
+``"embree"`` (the default: Embree called directly, ``adaptlps.preprocess.embree``), Open3D's
+RaycastingScene and embreex; benchmarks/bench_raycast.py compares them (the direct one builds
+and casts fastest; embreex copies vertices element by element in Python).
 """
 
 from __future__ import annotations
@@ -117,14 +118,20 @@ class EmbreexScene:
         return t, prim, np.stack([out["u"], out["v"]], axis=1)
 
 
-BACKENDS = {"open3d": Open3DScene, "embreex": EmbreexScene}
+def _embree_scene(vertices: np.ndarray, triangles: np.ndarray):
+    from adaptlps.preprocess.embree import EmbreeScene
+
+    return EmbreeScene(vertices, triangles)
+
+
+BACKENDS = {"embree": _embree_scene, "open3d": Open3DScene, "embreex": EmbreexScene}
 
 
 def _misses(n: int):
     return np.full(n, np.inf, np.float32), np.full(n, -1, np.int64), np.zeros((n, 2), np.float32)
 
 
-def build_scene(vertices: np.ndarray, triangles: np.ndarray, backend: str = "open3d"):
+def build_scene(vertices: np.ndarray, triangles: np.ndarray, backend: str = "embree"):
     """A ray-casting scene of a triangle mesh with the chosen backend."""
     return BACKENDS[backend](vertices, triangles)
 
@@ -292,7 +299,7 @@ def raycast_scan(
     sensor: SensorModel,
     T_map_virtual: np.ndarray,
     T_map_source: np.ndarray,
-    backend: str = "open3d",
+    backend: str = "embree",
 ) -> VirtualScan:
     """Ray cast one virtual scan.
 

@@ -13,7 +13,7 @@ from adaptlps.preprocess.stages.raycast import (
 )
 from adaptlps.shared.sensors import preset, sensor_from_table
 
-BACKENDS = ["open3d", "embreex"]
+BACKENDS = ["embree", "open3d", "embreex"]
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -134,18 +134,47 @@ def test_range_limits_and_virtual_pose():
     assert vs.range_m[vs.mask].min() >= sensor.min_range_m
 
 
-def test_backends_agree_on_a_random_scene():
+@pytest.mark.parametrize("backend", ["open3d", "embreex"])
+def test_backends_agree_on_a_random_scene(backend):
     rng = np.random.default_rng(0)
     v = rng.uniform(-10, 10, (600, 3)).astype(np.float32)
     f = rng.integers(0, 600, (200, 3))
     d = rng.normal(size=(2000, 3)).astype(np.float32)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    o = np.zeros_like(d)
-    a = build_scene(v, f, "open3d").cast(o, d)
-    b = build_scene(v, f, "embreex").cast(o, d)
+    # One origin for every ray, as the stage passes it (a broadcast view, not a copy).
+    o = np.broadcast_to(np.array([0.5, -0.25, 0.1], np.float32), d.shape)
+    a = build_scene(v, f, "embree").cast(o, d)
+    b = build_scene(v, f, backend).cast(o, d)
     assert np.array_equal(a[1], b[1])
     hit = a[1] >= 0
+    assert hit.sum() > 100
     assert np.allclose(a[0][hit], b[0][hit], rtol=1e-5)
+    assert np.allclose(a[2][hit], b[2][hit], atol=1e-4)  # barycentric u, v of the hit
+    assert np.isinf(a[0][~hit]).all() and (a[2][~hit] == 0).all()
+
+
+def test_embree_scene_keeps_its_buffers_and_refuses_bad_indices():
+    from adaptlps.preprocess.embree import EmbreeScene
+
+    v = np.array([[2.0, -1.0, -1.0], [2.0, 1.0, -1.0], [2.0, 0.0, 1.0]])  # float64, copied
+    scene = EmbreeScene(v, np.array([[0, 1, 2]]))
+    v[:] = 0  # the caller's array may change: Embree reads the scene's own copy
+    t, prim, uv = scene.cast(np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0]], np.float32))
+    assert t[0] == pytest.approx(2.0, abs=1e-6) and prim[0] == 0
+    # (2, 0, 0) = (1 - u - v) v0 + u v1 + v v2
+    assert uv[0] == pytest.approx([0.25, 0.5], abs=1e-5)
+    with pytest.raises(ValueError, match="past the last vertex"):
+        EmbreeScene(v, np.array([[0, 1, 3]]))
+
+
+def test_embree_library_override_must_exist(monkeypatch, tmp_path):
+    from adaptlps.preprocess.embree import _library_path
+
+    monkeypatch.setenv("ADAPTLPS_EMBREE", str(tmp_path / "libembree4.so"))
+    with pytest.raises(ImportError, match="ADAPTLPS_EMBREE=.*no such file"):
+        _library_path()
+    monkeypatch.delenv("ADAPTLPS_EMBREE")
+    assert "embree4" in _library_path()  # the one embreex ships
 
 
 def test_scene_cache_evicts_before_it_builds():

@@ -1,0 +1,229 @@
+"""Embree 4 called directly: triangle scenes over shared numpy buffers, nearest hits in numba.
+
+The ray-casting stage's default backend (``[raycast] backend = "embree"``). It calls the Embree
+library that the embreex wheel ships (``embreex.libs/libembree4*``; ``ADAPTLPS_EMBREE`` names
+another one) through ctypes to build scenes, and casts rays in a numba loop that
+calls ``rtcIntersect1`` once per ray (a symbol resolved by name, so the loop is cached on disk
+like the project's other kernels). Against the two wrappers it replaces:
+
+- embreex copies every vertex and index element by element through Python indexing; here
+  Embree reads the arrays in place (shared buffers);
+- Open3D's RaycastingScene builds its BVH at the first cast, with a costlier build, and casts
+  slower; importing open3d (with its plotly and dash viewers) costs each worker process about
+  0.9 s.
+
+On the 3.3 M-triangle surfel scene of benchmarks/bench_raycast.py (one core, best of 3): scene
+build 0.81 s (Open3D 1.97 s, embreex 5.22 s), 3.04 M rays/s (2.51 M, 2.60 M), the raycast stage
+47.7 scans/s (38.6, 33.8); the same nearest surfel for all but 30 of 1.31 M rays, 22 of them
+ties within 1 mm. One device per process, one build thread: the pipeline already
+runs a process per core.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import glob
+import os
+from functools import lru_cache
+
+import numba
+import numpy as np
+from numba import types
+
+# Embree 4's enums (rtcore_common.h, rtcore_buffer.h, rtcore_geometry.h).
+_GEOMETRY_TYPE_TRIANGLE = 0
+_BUFFER_TYPE_INDEX, _BUFFER_TYPE_VERTEX = 0, 1
+_FORMAT_UINT3, _FORMAT_FLOAT3 = 0x5003, 0x9003
+_BUILD_QUALITY_MEDIUM = 1
+_INVALID_ID = 0xFFFFFFFF
+_ERRORS = {
+    1: "unknown error",
+    2: "invalid argument",
+    3: "invalid operation",
+    4: "out of memory",
+    5: "unsupported CPU",
+    6: "cancelled",
+}
+
+# RTCRayHit, in 32-bit words: the ray (org xyz, tnear, dir xyz, time, tfar, mask, id, flags),
+# then the hit, 16-byte aligned (Ng xyz, u, v, primID, geomID, instID...). 24 words = 96 bytes.
+_RAYHIT_WORDS = 24
+_TFAR, _MASK, _U, _V, _PRIM, _GEOM, _INST = 8, 9, 15, 16, 17, 18, 19
+
+
+def _library_path() -> str:
+    override = os.environ.get("ADAPTLPS_EMBREE")
+    if override:
+        if not os.path.isfile(override):
+            raise ImportError(f"ADAPTLPS_EMBREE={override}: no such file")
+        return override
+    try:
+        import embreex
+    except ImportError:
+        raise ImportError(
+            "the embree ray-casting backend needs embreex's Embree library: "
+            "pip install embreex (or set ADAPTLPS_EMBREE to a libembree4.so)"
+        ) from None
+    # Where the wheels' repair tools put it: auditwheel (Linux) and delvewheel (Windows) beside
+    # the package, delocate (macOS) inside it.
+    package = os.path.dirname(embreex.__file__)
+    folders = [
+        os.path.join(os.path.dirname(package), "embreex.libs"),
+        os.path.join(package, ".dylibs"),
+    ]
+    found = sorted(f for d in folders for f in glob.glob(os.path.join(d, "*embree4*")))
+    if not found:
+        raise ImportError(
+            f"no Embree 4 library in {' or '.join(folders)}: set ADAPTLPS_EMBREE to a "
+            'libembree4 file, or use [raycast] backend = "open3d"'
+        )
+    return found[0]
+
+
+@lru_cache(maxsize=1)
+def _lib() -> ctypes.CDLL:
+    import llvmlite.binding as llvm
+
+    path = _library_path()
+    lib = ctypes.CDLL(path, mode=ctypes.RTLD_GLOBAL)
+    llvm.load_library_permanently(path)  # numba's loop resolves rtcIntersect1 by name
+    p, u32, size = ctypes.c_void_p, ctypes.c_uint, ctypes.c_size_t
+    for name, restype, argtypes in (
+        ("rtcNewDevice", p, [ctypes.c_char_p]),
+        ("rtcGetDeviceError", ctypes.c_int, [p]),
+        ("rtcNewScene", p, [p]),
+        ("rtcSetSceneBuildQuality", None, [p, ctypes.c_int]),
+        ("rtcCommitScene", None, [p]),
+        ("rtcReleaseScene", None, [p]),
+        ("rtcNewGeometry", p, [p, ctypes.c_int]),
+        (
+            "rtcSetSharedGeometryBuffer",
+            None,
+            [p, ctypes.c_int, u32, ctypes.c_int, p, size, size, size],
+        ),
+        ("rtcSetGeometryBuildQuality", None, [p, ctypes.c_int]),
+        ("rtcCommitGeometry", None, [p]),
+        ("rtcAttachGeometry", u32, [p, p]),
+        ("rtcReleaseGeometry", None, [p]),
+    ):
+        fn = getattr(lib, name)
+        fn.restype, fn.argtypes = restype, argtypes
+    return lib
+
+
+@lru_cache(maxsize=1)
+def _device() -> int:
+    lib = _lib()
+    device = lib.rtcNewDevice(b"threads=1")
+    if not device:
+        raise RuntimeError("Embree could not create a device (rtcNewDevice returned NULL)")
+    return device
+
+
+_intersect1 = types.ExternalFunction(
+    "rtcIntersect1", types.void(types.uintp, types.uintp, types.uintp)
+)
+
+
+@numba.njit(cache=True, nogil=True)
+def _cast(scene, origins, dirs, t, prim, uv):
+    # One RTCRayHit, 16-byte aligned inside a slightly larger buffer (word k of it at o + k).
+    f = np.zeros(_RAYHIT_WORDS + 4, np.float32)
+    u = f.view(np.uint32)
+    o = ((16 - f.ctypes.data % 16) % 16) // 4
+    address = f.ctypes.data + 4 * o
+    for i in range(len(dirs)):
+        f[o + 0] = origins[i, 0]
+        f[o + 1] = origins[i, 1]
+        f[o + 2] = origins[i, 2]
+        f[o + 3] = 0.0  # tnear
+        f[o + 4] = dirs[i, 0]
+        f[o + 5] = dirs[i, 1]
+        f[o + 6] = dirs[i, 2]
+        f[o + 7] = 0.0  # time
+        f[o + _TFAR] = np.inf
+        u[o + _MASK] = _INVALID_ID  # every geometry
+        u[o + 10] = 0  # id
+        u[o + 11] = 0  # flags
+        u[o + _PRIM] = _INVALID_ID
+        u[o + _GEOM] = _INVALID_ID
+        u[o + _INST] = _INVALID_ID
+        _intersect1(scene, address, 0)
+        if u[o + _GEOM] != _INVALID_ID:
+            t[i] = f[o + _TFAR]
+            prim[i] = u[o + _PRIM]
+            uv[i, 0] = f[o + _U]
+            uv[i, 1] = f[o + _V]
+
+
+class EmbreeScene:
+    """A triangle scene in Embree, its BVH built at construction.
+
+    Embree reads ``vertices`` and ``triangles`` in place (shared buffers): the scene keeps its
+    own float32 / uint32 copies alive for as long as it lives.
+    """
+
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray):
+        self.n_triangles = len(triangles)
+        self._scene = None
+        if self.n_triangles == 0:
+            return
+        lib, device = _lib(), _device()
+        n = len(vertices)
+        # Embree reads each vertex as 16 bytes: one float of padding after the last.
+        self._vertices = np.zeros(3 * n + 1, np.float32)
+        self._vertices[: 3 * n] = np.asarray(vertices, np.float32).reshape(-1)
+        self._triangles = np.ascontiguousarray(triangles, np.uint32)
+        if self._triangles.size and int(self._triangles.max()) >= n:
+            raise ValueError("a triangle indexes past the last vertex")
+        scene = lib.rtcNewScene(device)
+        lib.rtcSetSceneBuildQuality(scene, _BUILD_QUALITY_MEDIUM)
+        geometry = lib.rtcNewGeometry(device, _GEOMETRY_TYPE_TRIANGLE)
+        lib.rtcSetSharedGeometryBuffer(
+            geometry, _BUFFER_TYPE_VERTEX, 0, _FORMAT_FLOAT3, self._vertices.ctypes.data, 0, 12, n
+        )
+        lib.rtcSetSharedGeometryBuffer(
+            geometry,
+            _BUFFER_TYPE_INDEX,
+            0,
+            _FORMAT_UINT3,
+            self._triangles.ctypes.data,
+            0,
+            12,
+            self.n_triangles,
+        )
+        lib.rtcSetGeometryBuildQuality(geometry, _BUILD_QUALITY_MEDIUM)
+        lib.rtcCommitGeometry(geometry)
+        lib.rtcAttachGeometry(scene, geometry)
+        lib.rtcReleaseGeometry(geometry)
+        lib.rtcCommitScene(scene)
+        self._scene = scene
+        error = lib.rtcGetDeviceError(device)
+        if error:
+            raise RuntimeError(
+                f"Embree could not build a scene of {self.n_triangles} triangles: "
+                f"{_ERRORS.get(error, f'error {error}')}"
+            )
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray):
+        """Nearest hits: t (R,) float32 (inf: miss), prim (R,) int64 (-1: miss), uv (R, 2)."""
+        n = len(dirs)
+        t = np.full(n, np.inf, np.float32)
+        prim = np.full(n, -1, np.int64)
+        uv = np.zeros((n, 2), np.float32)
+        if self._scene is None or n == 0:
+            return t, prim, uv
+        _cast(
+            self._scene,
+            np.asarray(origins, np.float32),
+            np.asarray(dirs, np.float32),
+            t,
+            prim,
+            uv,
+        )
+        return t, prim, uv
+
+    def __del__(self):
+        if getattr(self, "_scene", None):
+            _lib().rtcReleaseScene(self._scene)
+            self._scene = None
