@@ -72,6 +72,14 @@
         20.9 M triangles, 3.97 GB at its peak through a block change (5.66 GB when the scene
         cache built the new scene before evicting the old). 2 x 3.97 + 0.37 (main) = 8.3 GB.
 
+        Again on 2026-12-23, the same map (4,500 scans, 47.2 M voxels; map stage peak 1.46 GB),
+        the surfels now written straight into one vertex and one index array: the densest
+        block scene (20.9 M triangles) peaks at 3.31 GB with the direct Embree backend (built
+        and cast into in 17.5 s, the neighbouring block in 14.5 s) and 3.50 GB with Open3D
+        (29.0 s, 20.2 s). Before that change the direct backend, which builds its BVH at once
+        while the per-tile pieces and their concatenation were still held, peaked at 4.77 GB.
+        2 x 3.31 + 0.37 (main) = 7.0 GB (``--backend open3d`` measures the other).
+
 Numbers go to stdout (and --json FILE).
 """
 
@@ -523,7 +531,7 @@ def scene_memory(args) -> dict:
 
     base_rss = current_rss_mb()
     static_map = StaticMap(zarr.open_group(str(Path(args.keep) / "map.zarr"), mode="r"))
-    cfg = RaycastConfig()
+    cfg = RaycastConfig(**({"backend": args.backend} if args.backend else {}))
     sensor = preset("hdl32")
     reach = sensor.max_range_m + cfg.surfel_max_m
     pos = static_map.group["positions"][:]
@@ -555,6 +563,7 @@ def scene_memory(args) -> dict:
         centre = (np.array(b, float)) * cfg.scene_block_m
         o = np.broadcast_to(np.r_[centre, 0.0].astype(np.float32), dirs.shape)
         static.scene.cast(o, dirs)
+        out["backend"] = cfg.backend
         out[f"block_{k}"] = {
             "block": list(b),
             "tiles": len(ids),
@@ -595,6 +604,7 @@ def main() -> None:
     m.add_argument("--scans", type=int, default=4500)
     m.add_argument("--json", default=None)
     m.add_argument("--world", choices=("corridor", "dense"), default="corridor")
+    m.add_argument("--backend", default=None, help="[raycast] backend of the scene phase")
     m.add_argument("--keep", default=None, help="folder to keep the map in (dense: a temp one)")
     m.add_argument("--parent-mb", type=float, default=None, help="main process peak to add")
     m.add_argument("--child", choices=("map", "scene"), default=None, help=argparse.SUPPRESS)
@@ -619,6 +629,7 @@ def memory_parent(args) -> dict:
             cmd = [sys.executable, __file__, "memory", "--scans", str(args.scans)]
             cmd += ["--world", args.world, "--child", phase, "--json", str(folder / "r.json")]
             cmd += ["--keep", keep] if keep else []
+            cmd += ["--backend", args.backend] if args.backend else []
             subprocess.check_call(cmd, stdout=sys.stderr)
             return json.loads((folder / "r.json").read_text())
         finally:

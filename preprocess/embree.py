@@ -156,11 +156,38 @@ def _cast(scene, origins, dirs, t, prim, uv):
             uv[i, 1] = f[o + _V]
 
 
+def vertex_buffer(n: int) -> np.ndarray:
+    """An (n, 3) float32 array that ``EmbreeScene`` uses in place (padded as Embree needs)."""
+    return np.empty(3 * n + 1, np.float32)[: 3 * n].reshape(n, 3)
+
+
+def _padded(vertices: np.ndarray) -> bool:
+    # A C-contiguous float32 (n, 3) view at the start of a buffer at least 4 bytes longer.
+    if vertices.dtype != np.float32 or vertices.ndim != 2 or vertices.shape[1] != 3:
+        return False
+    base = vertices.base
+    while isinstance(base, np.ndarray) and base.base is not None:
+        base = base.base
+    return (
+        vertices.flags.c_contiguous
+        and isinstance(base, np.ndarray)
+        and base.ctypes.data <= vertices.ctypes.data
+        and vertices.ctypes.data + vertices.nbytes + 4 <= base.ctypes.data + base.nbytes
+    )
+
+
+def _copy_padded(vertices: np.ndarray) -> np.ndarray:
+    out = vertex_buffer(len(vertices))
+    out[...] = np.asarray(vertices, np.float32).reshape(-1, 3)
+    return out
+
+
 class EmbreeScene:
     """A triangle scene in Embree, its BVH built at construction.
 
-    Embree reads ``vertices`` and ``triangles`` in place (shared buffers): the scene keeps its
-    own float32 / uint32 copies alive for as long as it lives.
+    Embree reads the vertices and triangles in place (shared buffers) for as long as the scene
+    lives: arrays already in its layout (``vertex_buffer``, 32-bit indices) are used as they are
+    and must not change while the scene lives; others are copied first.
     """
 
     def __init__(self, vertices: np.ndarray, triangles: np.ndarray):
@@ -170,11 +197,18 @@ class EmbreeScene:
             return
         lib, device = _lib(), _device()
         n = len(vertices)
-        # Embree reads each vertex as 16 bytes: one float of padding after the last.
-        self._vertices = np.zeros(3 * n + 1, np.float32)
-        self._vertices[: 3 * n] = np.asarray(vertices, np.float32).reshape(-1)
-        self._triangles = np.ascontiguousarray(triangles, np.uint32)
-        if self._triangles.size and int(self._triangles.max()) >= n:
+        # Arrays already in Embree's layout are used in place (a block scene's are GBs): float32
+        # vertices from ``vertex_buffer`` (Embree reads each vertex as 16 bytes, so one float of
+        # padding must follow the last) and C-contiguous 32-bit indices; others are copied.
+        self._vertices = vertices if _padded(vertices) else _copy_padded(vertices)
+        triangles = np.asarray(triangles)
+        if np.issubdtype(triangles.dtype, np.signedinteger) and int(triangles.min()) < 0:
+            raise ValueError("a triangle has a negative vertex index")
+        if triangles.dtype in (np.uint32, np.int32) and triangles.flags.c_contiguous:
+            self._triangles = triangles.view(np.uint32)
+        else:
+            self._triangles = np.ascontiguousarray(triangles, np.uint32)
+        if int(self._triangles.max()) >= n:
             raise ValueError("a triangle indexes past the last vertex")
         scene = lib.rtcNewScene(device)
         lib.rtcSetSceneBuildQuality(scene, _BUILD_QUALITY_MEDIUM)

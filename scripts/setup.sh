@@ -6,7 +6,7 @@ cd "$(dirname "$0")/.."
 VENV=${1:-.venv}
 PY=${PYTHON:-python3}
 
-# Open3D (the ray-casting reference in the benchmarks) needs libusb at import time.
+# Open3D (the ray-casting backend pipelines.toml keeps for the benchmark) needs libusb at import.
 if ! ldconfig -p 2>/dev/null | grep -q "libusb-1.0.so.0"; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     echo "setup: installing Debian's libusb-1.0-0 (needed by Open3D)"

@@ -232,9 +232,19 @@ class StaticScene:
         ids=(),
         space: str = "challenge16",
     ) -> StaticScene:
-        """Build one surfel scene of several map tiles (``space``: the map's label space)."""
-        verts, tris, sem, inst, inten = [], [], [], [], []
-        base = 0
+        """Build one surfel scene of several map tiles (``space``: the map's label space).
+
+        The surfels are written into one vertex and one index array as they are made (no
+        per-tile pieces concatenated): a block scene's arrays take GBs, and the direct Embree
+        backend builds its BVH over them in place.
+        """
+        from adaptlps.preprocess.embree import vertex_buffer
+
+        per = (4, 2) if cfg.surfel_shape == "square" else (3, 1)  # vertices, triangles a surfel
+        n = sum(len(tile) for tile in tiles)
+        verts = vertex_buffer(per[0] * n)
+        tris = np.empty((per[1] * n, 3), np.int32)
+        v0 = t0 = 0
         for tile in tiles:
             v, f = surfel_mesh(
                 tile.points,
@@ -242,25 +252,21 @@ class StaticScene:
                 surfel_half_size(tile, cfg, voxel_m, space),
                 cfg.surfel_shape,
             )
-            verts.append(v)
-            tris.append(f + base)
-            base += len(v)
-            sem.append(tile.semantic)
-            inst.append(tile.instance)
-            inten.append(tile.intensity)
+            verts[v0 : v0 + len(v)] = v
+            np.add(f, v0, out=tris[t0 : t0 + len(f)])
+            v0, t0 = v0 + len(v), t0 + len(f)
 
-        def cat(parts, dtype, width=None):
-            if parts:
-                return np.concatenate(parts)
-            return np.zeros((0, width) if width else (0,), dtype)
+        def cat(name, dtype):
+            parts = [np.asarray(getattr(tile, name)) for tile in tiles]
+            return np.concatenate(parts).astype(dtype, copy=False) if parts else np.zeros(0, dtype)
 
         return cls(
-            build_scene(cat(verts, np.float32, 3), cat(tris, np.int32, 3), cfg.backend),
-            cat(sem, np.uint8),
-            cat(inst, np.uint32),
-            cat(inten, np.float32),
+            build_scene(verts, tris, cfg.backend),
+            cat("semantic", np.uint8),
+            cat("instance", np.uint32),
+            cat("intensity", np.float32),
             tuple(ids),
-            2 if cfg.surfel_shape == "square" else 1,
+            per[1],
         )
 
 

@@ -167,6 +167,23 @@ def test_embree_scene_keeps_its_buffers_and_refuses_bad_indices():
         EmbreeScene(v, np.array([[0, 1, 3]]))
 
 
+def test_embree_scene_uses_padded_float32_buffers_in_place():
+    from adaptlps.preprocess.embree import EmbreeScene, vertex_buffer
+
+    tri = np.array([[2.0, -1.0, -1.0], [2.0, 1.0, -1.0], [2.0, 0.0, 1.0]], np.float32)
+    padded = vertex_buffer(3)
+    padded[...] = tri
+    f = np.array([[0, 1, 2]], np.int32)
+    scene = EmbreeScene(padded, f)
+    assert np.shares_memory(scene._vertices, padded) and np.shares_memory(scene._triangles, f)
+    # A plain float32 array has no padding after its last vertex: Embree gets a copy.
+    assert not np.shares_memory(EmbreeScene(tri, f)._vertices, tri)
+    with pytest.raises(ValueError, match="negative"):
+        EmbreeScene(tri, np.array([[0, 1, -1]]))
+    t, prim, _ = scene.cast(np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0]], np.float32))
+    assert t[0] == pytest.approx(2.0, abs=1e-6) and prim[0] == 0
+
+
 def test_embree_library_override_must_exist(monkeypatch, tmp_path):
     from adaptlps.preprocess.embree import _library_path
 
