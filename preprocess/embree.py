@@ -14,8 +14,8 @@ like the project's other kernels). Against the two wrappers it replaces:
 
 On the 3.3 M-triangle surfel scene of benchmarks/bench_raycast.py (one core, best of 3): scene
 build 0.81 s (Open3D 1.97 s, embreex 5.22 s), 3.04 M rays/s (2.51 M, 2.60 M), the raycast stage
-47.7 scans/s (38.6, 33.8); the same nearest surfel for all but 30 of 1.31 M rays, 22 of them
-ties within 1 mm. One device per process, one build thread: the pipeline already
+47.7 scans/s (38.6, 33.8); the same nearest surfel as Open3D's for all but 30 of 1.31 M rays
+(22 of them ties within 1 mm). One device per process, one build thread: the pipeline already
 runs a process per core.
 """
 
@@ -35,6 +35,7 @@ _GEOMETRY_TYPE_TRIANGLE = 0
 _BUFFER_TYPE_INDEX, _BUFFER_TYPE_VERTEX = 0, 1
 _FORMAT_UINT3, _FORMAT_FLOAT3 = 0x5003, 0x9003
 _BUILD_QUALITY_MEDIUM = 1
+_DEVICE_PROPERTY_VERSION_MAJOR = 1
 _INVALID_ID = 0xFFFFFFFF
 _ERRORS = {
     1: "unknown error",
@@ -91,6 +92,7 @@ def _lib() -> ctypes.CDLL:
     for name, restype, argtypes in (
         ("rtcNewDevice", p, [ctypes.c_char_p]),
         ("rtcGetDeviceError", ctypes.c_int, [p]),
+        ("rtcGetDeviceProperty", ctypes.c_ssize_t, [p, ctypes.c_int]),
         ("rtcNewScene", p, [p]),
         ("rtcSetSceneBuildQuality", None, [p, ctypes.c_int]),
         ("rtcCommitScene", None, [p]),
@@ -117,6 +119,10 @@ def _device() -> int:
     device = lib.rtcNewDevice(b"threads=1")
     if not device:
         raise RuntimeError("Embree could not create a device (rtcNewDevice returned NULL)")
+    # The ray layout and rtcIntersect1's arguments are Embree 4's (Embree 3 takes a context).
+    major = lib.rtcGetDeviceProperty(device, _DEVICE_PROPERTY_VERSION_MAJOR)
+    if major != 4:
+        raise ImportError(f"{_library_path()}: Embree {major}; the embree backend needs Embree 4")
     return device
 
 
