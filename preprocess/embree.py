@@ -24,6 +24,7 @@ from __future__ import annotations
 import ctypes
 import glob
 import os
+import weakref
 from functools import lru_cache
 
 import numba
@@ -238,6 +239,9 @@ class EmbreeScene:
         lib.rtcReleaseGeometry(geometry)
         lib.rtcCommitScene(scene)
         self._scene = scene
+        # Released with the object, or at exit while the library is still loaded (a __del__
+        # would run at interpreter shutdown, after the module's globals are gone).
+        weakref.finalize(self, lib.rtcReleaseScene, scene)
         error = lib.rtcGetDeviceError(device)
         if error:
             raise RuntimeError(
@@ -262,8 +266,3 @@ class EmbreeScene:
             uv,
         )
         return t, prim, uv
-
-    def __del__(self):
-        if getattr(self, "_scene", None):
-            _lib().rtcReleaseScene(self._scene)
-            self._scene = None
