@@ -78,7 +78,11 @@
         and cast into in 17.5 s, the neighbouring block in 14.5 s) and 3.50 GB with Open3D
         (29.0 s, 20.2 s). Before that change the direct backend, which builds its BVH at once
         while the per-tile pieces and their concatenation were still held, peaked at 4.77 GB.
-        2 x 3.31 + 0.37 (main) = 7.0 GB (``--backend open3d`` measures the other).
+        2 x 3.31 + 0.37 (main) = 7.0 GB (``--backend open3d`` measures the other). With the
+        blocks built as the stage builds them (``raycast.block_scene``: instances of per-tile
+        scenes, each tile built once while blocks reach it): the densest block 16.0 s and
+        2.79 GB at its peak, the neighbouring block 1.4 s (it reuses the tiles they share), so
+        2 x 2.79 + 0.37 = 6.0 GB.
 
 Numbers go to stdout (and --json FILE).
 """
@@ -553,10 +557,8 @@ def scene_memory(args) -> dict:
         ids = raycast.tiles_for_block(static_map, b, cfg.scene_block_m, reach)
         t = time.perf_counter()
 
-        def build(ids=ids):
-            tiles = static_map.tiles(ids)
-            voxel_m = static_map.group.attrs["voxel_m"]
-            return raycast.StaticScene.from_tiles(tiles, cfg, voxel_m, ids)
+        def build(b=b):  # as the stage builds it (per-tile scenes reused with Embree)
+            return raycast.block_scene(static_map, b, cfg, sensor.max_range_m, "challenge16", "m")
 
         static = None  # as _compute_part: no reference to the old scene while the cache evicts
         static = cache.get(b, build)

@@ -1,5 +1,9 @@
 """Embree 4 called directly: triangle scenes over shared numpy buffers, nearest hits in numba.
 
+``EmbreeScene`` is one triangle mesh; ``InstancedScene`` casts into several of them at once
+(instances: only a BVH over their bounds is built), which the ray-casting stage uses to reuse
+each map tile's scene across the scene blocks that reach it.
+
 The ray-casting stage's default backend (``[raycast] backend = "embree"``). It calls the Embree
 library that the embreex wheel ships (``embreex.libs/libembree4*``; ``ADAPTLPS_EMBREE`` names
 another one) through ctypes to build scenes, and casts rays in a numba loop that
@@ -37,6 +41,10 @@ _BUFFER_TYPE_INDEX, _BUFFER_TYPE_VERTEX = 0, 1
 _FORMAT_UINT3, _FORMAT_FLOAT3 = 0x5003, 0x9003
 _BUILD_QUALITY_MEDIUM = 1
 _DEVICE_PROPERTY_VERSION_MAJOR = 1
+_GEOMETRY_TYPE_INSTANCE = 121
+_FORMAT_FLOAT3X4_COLUMN_MAJOR = 0x9234
+_IDENTITY_3X4 = np.array([1, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0], np.float32)
+_NO_INSTANCES = np.zeros(0, np.int64)
 _INVALID_ID = 0xFFFFFFFF
 _ERRORS = {
     1: "unknown error",
@@ -107,6 +115,9 @@ def _lib() -> ctypes.CDLL:
         ("rtcSetGeometryBuildQuality", None, [p, ctypes.c_int]),
         ("rtcCommitGeometry", None, [p]),
         ("rtcAttachGeometry", u32, [p, p]),
+        ("rtcAttachGeometryByID", None, [p, p, u32]),
+        ("rtcSetGeometryInstancedScene", None, [p, p]),
+        ("rtcSetGeometryTransform", None, [p, u32, ctypes.c_int, p]),
         ("rtcReleaseGeometry", None, [p]),
     ):
         fn = getattr(lib, name)
@@ -133,7 +144,7 @@ _intersect1 = types.ExternalFunction(
 
 
 @numba.njit(cache=True, nogil=True)
-def _cast(scene, origins, dirs, t, prim, uv):
+def _cast(scene, first, origins, dirs, t, prim, uv):
     # One RTCRayHit, 16-byte aligned inside a slightly larger buffer (word k of it at o + k).
     f = np.zeros(_RAYHIT_WORDS + 4, np.float32)
     u = f.view(np.uint32)
@@ -158,7 +169,10 @@ def _cast(scene, origins, dirs, t, prim, uv):
         _intersect1(scene, address, 0)
         if u[o + _GEOM] != _INVALID_ID:
             t[i] = f[o + _TFAR]
-            prim[i] = u[o + _PRIM]
+            p = np.int64(u[o + _PRIM])
+            if u[o + _INST] != _INVALID_ID:
+                p += first[u[o + _INST]]  # an instance's triangles follow those before it
+            prim[i] = p
             uv[i, 0] = f[o + _U]
             uv[i, 1] = f[o + _V]
 
@@ -242,27 +256,66 @@ class EmbreeScene:
         # Released with the object, or at exit while the library is still loaded (a __del__
         # would run at interpreter shutdown, after the module's globals are gone).
         weakref.finalize(self, lib.rtcReleaseScene, scene)
-        error = lib.rtcGetDeviceError(device)
-        if error:
-            raise RuntimeError(
-                f"Embree could not build a scene of {self.n_triangles} triangles: "
-                f"{_ERRORS.get(error, f'error {error}')}"
-            )
+        _check(device, f"a scene of {self.n_triangles} triangles")
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray):
         """Nearest hits: t (R,) float32 (inf: miss), prim (R,) int64 (-1: miss), uv (R, 2)."""
-        n = len(dirs)
-        t = np.full(n, np.inf, np.float32)
-        prim = np.full(n, -1, np.int64)
-        uv = np.zeros((n, 2), np.float32)
-        if self._scene is None or n == 0:
-            return t, prim, uv
-        _cast(
-            self._scene,
-            np.asarray(origins, np.float32),
-            np.asarray(dirs, np.float32),
-            t,
-            prim,
-            uv,
-        )
+        return _nearest(self._scene, _NO_INSTANCES, origins, dirs)
+
+
+class InstancedScene:
+    """Several ``EmbreeScene`` s cast into as one, each an instance (a two-level BVH).
+
+    Only the top level, a BVH over the parts' bounds, is built here; the parts' own BVHs are
+    reused as they are. Consecutive scene blocks share most of their map tiles, so a tile's
+    scene built once serves every block that reaches it. A hit's triangle is numbered as in the
+    parts' concatenation (part k's triangles follow those of parts 0 .. k-1).
+    """
+
+    def __init__(self, parts: list[EmbreeScene]):
+        self.parts = list(parts)  # Embree reads them: they live as long as this scene
+        counts = np.array([p.n_triangles for p in self.parts], np.int64)
+        self.n_triangles = int(counts.sum())
+        self._first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        self._scene = None
+        if self.n_triangles == 0:
+            return
+        lib, device = _lib(), _device()
+        scene = lib.rtcNewScene(device)
+        lib.rtcSetSceneBuildQuality(scene, _BUILD_QUALITY_MEDIUM)
+        for k, part in enumerate(self.parts):
+            if part._scene is None:
+                continue  # no triangles
+            geometry = lib.rtcNewGeometry(device, _GEOMETRY_TYPE_INSTANCE)
+            lib.rtcSetGeometryInstancedScene(geometry, part._scene)
+            lib.rtcSetGeometryTransform(
+                geometry, 0, _FORMAT_FLOAT3X4_COLUMN_MAJOR, _IDENTITY_3X4.ctypes.data
+            )
+            lib.rtcCommitGeometry(geometry)
+            lib.rtcAttachGeometryByID(scene, geometry, k)  # the hit's instID is k
+            lib.rtcReleaseGeometry(geometry)
+        lib.rtcCommitScene(scene)
+        self._scene = scene
+        weakref.finalize(self, lib.rtcReleaseScene, scene)
+        _check(device, f"an instance scene of {len(self.parts)} parts")
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray):
+        """Nearest hits, as ``EmbreeScene.cast`` (prim numbered over all parts)."""
+        return _nearest(self._scene, self._first, origins, dirs)
+
+
+def _check(device, what: str) -> None:
+    error = _lib().rtcGetDeviceError(device)
+    if error:
+        raise RuntimeError(f"Embree could not build {what}: {_ERRORS.get(error, f'error {error}')}")
+
+
+def _nearest(scene, first: np.ndarray, origins: np.ndarray, dirs: np.ndarray):
+    n = len(dirs)
+    t = np.full(n, np.inf, np.float32)
+    prim = np.full(n, -1, np.int64)
+    uv = np.zeros((n, 2), np.float32)
+    if scene is None or n == 0:
         return t, prim, uv
+    _cast(scene, first, np.asarray(origins, np.float32), np.asarray(dirs, np.float32), t, prim, uv)
+    return t, prim, uv

@@ -17,7 +17,12 @@ Scans share a scene: the trajectory is cut into ``scene_block_m`` squares, and t
 sensor lies in one square cast into one scene made of every map tile within the sensor's
 maximum range of that square (built once per process, LRU-cached). One scene per stretch is
 ~10x faster than one per tile (a ray would enter several tiles' bounding boxes and pay a cast
-in each).
+in each). With the direct Embree backend a block's scene is a two-level one: an instance of
+each tile's own scene, kept while the next blocks still reach the tile, so consecutive blocks
+(which share most of their tiles) build only the tiles they newly reach (``block_scene``).
+On the dense 4,500-scan world of bench_pipeline.py's memory benchmark the block next to the
+densest one then takes 1.4 s instead of 14.5 s; a 200-scan sequence cast in 20 m blocks costs
+56 instead of 163 CPU-ms a scan (Open3D). Casts into a two-level scene are ~19% slower.
 
 Three backends give the same hits (up to ties between coincident surfels), all Embree:
 ``"embree"`` (the default: Embree called directly, ``adaptlps.preprocess.embree``), Open3D's
@@ -231,6 +236,7 @@ class StaticScene:
         voxel_m: float,
         ids=(),
         space: str = "challenge16",
+        tile_scenes: TileScenes | None = None,
     ) -> StaticScene:
         """Build one surfel scene of several map tiles (``space``: the map's label space).
 
@@ -241,6 +247,8 @@ class StaticScene:
         from adaptlps.preprocess.embree import vertex_buffer
 
         per = (4, 2) if cfg.surfel_shape == "square" else (3, 1)  # vertices, triangles a surfel
+        if tile_scenes is not None:
+            return cls._instanced(tiles, cfg, voxel_m, tuple(ids), space, tile_scenes, per[1])
         n = sum(len(tile) for tile in tiles)
         verts = vertex_buffer(per[0] * n)
         tris = np.empty((per[1] * n, 3), np.int32)
@@ -256,18 +264,82 @@ class StaticScene:
             np.add(f, v0, out=tris[t0 : t0 + len(f)])
             v0, t0 = v0 + len(v), t0 + len(f)
 
-        def cat(name, dtype):
-            parts = [np.asarray(getattr(tile, name)) for tile in tiles]
-            return np.concatenate(parts).astype(dtype, copy=False) if parts else np.zeros(0, dtype)
-
         return cls(
             build_scene(verts, tris, cfg.backend),
-            cat("semantic", np.uint8),
-            cat("instance", np.uint32),
-            cat("intensity", np.float32),
+            _concat(tiles, "semantic", np.uint8),
+            _concat(tiles, "instance", np.uint32),
+            _concat(tiles, "intensity", np.float32),
             tuple(ids),
             per[1],
         )
+
+    @classmethod
+    def _instanced(cls, tiles, cfg, voxel_m, ids, space, tile_scenes, triangles_per_surfel):
+        # One Embree scene per tile, kept in ``tile_scenes`` while blocks need it, and a block's
+        # scene of their instances: the next block builds only the tiles it newly reaches.
+        from adaptlps.preprocess.embree import EmbreeScene, InstancedScene, vertex_buffer
+
+        def build(k):
+            tile = tiles[k]
+            v, f = surfel_mesh(
+                tile.points,
+                tile.normal,
+                surfel_half_size(tile, cfg, voxel_m, space),
+                cfg.surfel_shape,
+            )
+            verts = vertex_buffer(len(v))
+            verts[...] = v
+            return EmbreeScene(verts, f)
+
+        parts = tile_scenes.scenes([(cfg, voxel_m, space, i) for i in ids], build)
+        return cls(
+            InstancedScene(parts),
+            _concat(tiles, "semantic", np.uint8),
+            _concat(tiles, "instance", np.uint32),
+            _concat(tiles, "intensity", np.float32),
+            ids,
+            triangles_per_surfel,
+        )
+
+
+def _concat(tiles, name: str, dtype) -> np.ndarray:
+    parts = [np.asarray(getattr(tile, name)) for tile in tiles]
+    return np.concatenate(parts).astype(dtype, copy=False) if parts else np.zeros(0, dtype)
+
+
+class TileScenes:
+    """Embree scenes of single map tiles, kept while the scene blocks being cast need them.
+
+    ``scenes`` drops every kept tile the new block does not use before it builds the missing
+    ones, so a process holds at most one block's tiles (as ``SceneCache(1)`` holds one block).
+    """
+
+    def __init__(self, prefix: tuple = (), store: dict | None = None):
+        self.prefix = prefix
+        self._scenes: dict = {} if store is None else store
+        self.built = 0
+
+    def for_map(self, map_key: str) -> TileScenes:
+        """The same kept scenes, keyed by the map as well (tiles of other maps are dropped)."""
+        return TileScenes((map_key,), self._scenes)
+
+    def scenes(self, keys: list, build) -> list:
+        """The scene of each key, ``build(index)`` for those not kept; the rest are dropped."""
+        keys = [self.prefix + tuple(k) for k in keys]
+        wanted = set(keys)
+        for key in [k for k in self._scenes if k not in wanted]:
+            del self._scenes[key]
+        out = []
+        for k, key in enumerate(keys):
+            if key not in self._scenes:
+                self._scenes[key] = build(k)
+                self.built += 1
+            out.append(self._scenes[key])
+        return out
+
+    def clear(self) -> None:
+        """Drop every tile scene."""
+        self._scenes.clear()
 
 
 # --- the stage -----------------------------------------------------------------------------------
@@ -442,6 +514,8 @@ class SceneCache:
 # One scene per process: the trajectory moves on, and a block scene can hold ~5M triangles
 # (~110 bytes each in Embree with its vertex and index copies).
 _SCENES = SceneCache(1)
+# The direct Embree backend's block scenes are instances of per-tile scenes, kept here.
+_TILE_SCENES = TileScenes()
 
 
 WHOLE_MAP = "all"
@@ -470,6 +544,32 @@ def tiles_for_block(
     # Horizontal distance between the block's square and each tile's bounds.
     gap = np.maximum(0.0, np.maximum(lo[:, :2] - b_hi, b_lo - hi[:, :2]))
     return np.flatnonzero(np.hypot(gap[:, 0], gap[:, 1]) <= reach_m).tolist()
+
+
+def block_scene(
+    static_map: StaticMap,
+    block,
+    cfg: RaycastConfig,
+    max_range_m: float,
+    space: str,
+    map_key: str,
+) -> StaticScene:
+    """The static scene of a block (or ``WHOLE_MAP``): every tile a ray from it can reach.
+
+    With the direct Embree backend a block's scene instances per-tile scenes, kept in this
+    process while the next block still reaches them (blocks of a trajectory overlap), so each
+    tile is built about once instead of once per block; a whole map is one plain scene.
+    """
+    ids = tiles_for_block(static_map, block, cfg.scene_block_m, max_range_m + cfg.surfel_max_m)
+    per_tile = cfg.backend == "embree" and block != WHOLE_MAP
+    return StaticScene.from_tiles(
+        static_map.tiles(ids),
+        cfg,
+        float(static_map.group.attrs["voxel_m"]),
+        ids,
+        space,
+        _TILE_SCENES.for_map(map_key) if per_tile else None,
+    )
 
 
 # --- the cached wrapper --------------------------------------------------------------------------
@@ -528,7 +628,6 @@ def _compute_part(job: Job, start: int, stop: int):
         T_world_virtual, T_out_virtual = virtual_poses(job, pose)
         T_world_source = pose["T_world_sensor"][:]
         origin = static_map.origin
-        voxel_m = float(static_map.group.attrs["voxel_m"])
         map_key = map_spec(job).key
         n = stop - start
         target = job.require_virtual_sensor()
@@ -552,11 +651,8 @@ def _compute_part(job: Job, start: int, stop: int):
             block = WHOLE_MAP if small else scene_block(T_mv[:3, 3], cfg.scene_block_m)
 
             def build(block=block):
-                ids = tiles_for_block(
-                    static_map, block, cfg.scene_block_m, sensor.max_range_m + cfg.surfel_max_m
-                )
-                return StaticScene.from_tiles(
-                    static_map.tiles(ids), cfg, voxel_m, ids, job.dataset.label_space
+                return block_scene(
+                    static_map, block, cfg, sensor.max_range_m, job.dataset.label_space, map_key
                 )
 
             static = None  # no reference to the previous scene while the cache may evict it

@@ -184,6 +184,35 @@ def test_embree_scene_uses_padded_float32_buffers_in_place():
     assert t[0] == pytest.approx(2.0, abs=1e-6) and prim[0] == 0
 
 
+def test_block_scenes_instance_tile_scenes_and_reuse_them():
+    from adaptlps.preprocess.stages.raycast import TileScenes
+
+    sensor = preset("hdl32")
+    tiles = [
+        plane_tile(z=z, extent=10.0, label=label)
+        for z, label in ((-1.7, 11), (-2.5, 12), (-3.1, 13))
+    ]
+    cfg = RaycastConfig(backend="embree")
+    cache = TileScenes()
+    T = np.eye(4)
+    plain = raycast_scan(
+        StaticScene.from_tiles(tiles[:2], cfg, 0.1), DynamicMeshes.empty(), sensor, T, T
+    )
+    first = StaticScene.from_tiles(tiles[:2], cfg, 0.1, (0, 1), tile_scenes=cache)
+    inst = raycast_scan(first, DynamicMeshes.empty(), sensor, T, T)
+    # The same nearest surfels: the upper plane hides the lower one, labels follow the hit.
+    assert inst.mask.sum() > 1000
+    assert np.array_equal(inst.semantic, plain.semantic) and (inst.semantic[inst.mask] == 11).all()
+    assert np.allclose(inst.range_m, plain.range_m)
+    assert cache.built == 2
+    # The next block reaches tiles 1 and 2: tile 1's scene is reused, tile 0's dropped.
+    second = StaticScene.from_tiles(tiles[1:], cfg, 0.1, (1, 2), tile_scenes=cache)
+    assert cache.built == 3 and second.scene.parts[0] is first.scene.parts[1]
+    below = raycast_scan(second, DynamicMeshes.empty(), sensor, T, T)
+    assert (below.semantic[below.mask] == 12).all()
+    assert len(cache._scenes) == 2
+
+
 def test_embree_library_override_must_exist(monkeypatch, tmp_path):
     from adaptlps.preprocess.embree import _library_path
 
