@@ -114,7 +114,6 @@ def _lib() -> ctypes.CDLL:
         ),
         ("rtcSetGeometryBuildQuality", None, [p, ctypes.c_int]),
         ("rtcCommitGeometry", None, [p]),
-        ("rtcAttachGeometry", u32, [p, p]),
         ("rtcAttachGeometryByID", None, [p, p, u32]),
         ("rtcSetGeometryInstancedScene", None, [p, p]),
         ("rtcSetGeometryTransform", None, [p, u32, ctypes.c_int, p]),
@@ -248,15 +247,8 @@ class EmbreeScene:
             self.n_triangles,
         )
         lib.rtcSetGeometryBuildQuality(geometry, _BUILD_QUALITY_MEDIUM)
-        lib.rtcCommitGeometry(geometry)
-        lib.rtcAttachGeometry(scene, geometry)
-        lib.rtcReleaseGeometry(geometry)
-        lib.rtcCommitScene(scene)
-        self._scene = scene
-        # Released with the object, or at exit while the library is still loaded (a __del__
-        # would run at interpreter shutdown, after the module's globals are gone).
-        weakref.finalize(self, lib.rtcReleaseScene, scene)
-        _check(device, f"a scene of {self.n_triangles} triangles")
+        _attach(scene, geometry, 0)
+        self._scene = _commit(self, scene, f"a scene of {self.n_triangles} triangles")
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray):
         """Nearest hits: t (R,) float32 (inf: miss), prim (R,) int64 (-1: miss), uv (R, 2)."""
@@ -291,23 +283,34 @@ class InstancedScene:
             lib.rtcSetGeometryTransform(
                 geometry, 0, _FORMAT_FLOAT3X4_COLUMN_MAJOR, _IDENTITY_3X4.ctypes.data
             )
-            lib.rtcCommitGeometry(geometry)
-            lib.rtcAttachGeometryByID(scene, geometry, k)  # the hit's instID is k
-            lib.rtcReleaseGeometry(geometry)
-        lib.rtcCommitScene(scene)
-        self._scene = scene
-        weakref.finalize(self, lib.rtcReleaseScene, scene)
-        _check(device, f"an instance scene of {len(self.parts)} parts")
+            _attach(scene, geometry, k)  # the hit's instID is k
+        self._scene = _commit(self, scene, f"an instance scene of {len(self.parts)} parts")
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray):
         """Nearest hits, as ``EmbreeScene.cast`` (prim numbered over all parts)."""
         return _nearest(self._scene, self._first, origins, dirs)
 
 
-def _check(device, what: str) -> None:
-    error = _lib().rtcGetDeviceError(device)
+def _attach(scene, geometry, geometry_id: int) -> None:
+    lib = _lib()
+    lib.rtcCommitGeometry(geometry)
+    lib.rtcAttachGeometryByID(scene, geometry, geometry_id)
+    lib.rtcReleaseGeometry(geometry)  # the scene holds it now
+
+
+def _commit(owner, scene, what: str):
+    """Build ``scene``'s BVH; the scene is released with ``owner``.
+
+    Also at exit, while the library is still loaded (a ``__del__`` would run at interpreter
+    shutdown, after the module's globals are gone).
+    """
+    lib = _lib()
+    lib.rtcCommitScene(scene)
+    weakref.finalize(owner, lib.rtcReleaseScene, scene)
+    error = lib.rtcGetDeviceError(_device())
     if error:
         raise RuntimeError(f"Embree could not build {what}: {_ERRORS.get(error, f'error {error}')}")
+    return scene
 
 
 def _nearest(scene, first: np.ndarray, origins: np.ndarray, dirs: np.ndarray):
