@@ -558,7 +558,9 @@ def scene_memory(args) -> dict:
         t = time.perf_counter()
 
         def build(b=b):  # as the stage builds it (per-tile scenes reused with Embree)
-            return raycast.block_scene(static_map, b, cfg, sensor.max_range_m, "challenge16", "m")
+            return raycast.block_scene(
+                static_map, b, cfg, sensor.max_range_m, "challenge16", str(args.keep)
+            )
 
         static = None  # as _compute_part: no reference to the old scene while the cache evicts
         static = cache.get(b, build)

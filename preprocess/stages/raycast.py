@@ -237,35 +237,44 @@ class StaticScene:
         ids=(),
         space: str = "challenge16",
         tile_scenes: TileScenes | None = None,
+        map_key: str = "",
     ) -> StaticScene:
         """Build one surfel scene of several map tiles (``space``: the map's label space).
 
         The surfels are written into one vertex and one index array as they are made (no
         per-tile pieces concatenated): a block scene's arrays take GBs, and the direct Embree
-        backend builds its BVH over them in place.
+        backend builds its BVH over them in place. With ``tile_scenes`` (direct Embree only)
+        the scene instead instances one scene per tile, kept there under ``map_key`` and the
+        tile's id while the next blocks still reach it: the next block builds only the tiles it
+        newly reaches.
         """
         from adaptlps.preprocess.embree import vertex_buffer
 
         per = (4, 2) if cfg.surfel_shape == "square" else (3, 1)  # vertices, triangles a surfel
-        if tile_scenes is not None:
-            return cls._instanced(tiles, cfg, voxel_m, tuple(ids), space, tile_scenes, per[1])
-        n = sum(len(tile) for tile in tiles)
-        verts = vertex_buffer(per[0] * n)
-        tris = np.empty((per[1] * n, 3), np.int32)
-        v0 = t0 = 0
-        for tile in tiles:
-            v, f = surfel_mesh(
-                tile.points,
-                tile.normal,
-                surfel_half_size(tile, cfg, voxel_m, space),
-                cfg.surfel_shape,
-            )
-            verts[v0 : v0 + len(v)] = v
-            np.add(f, v0, out=tris[t0 : t0 + len(f)])
-            v0, t0 = v0 + len(v), t0 + len(f)
+        if tile_scenes is None:
+            n = sum(len(tile) for tile in tiles)
+            verts = vertex_buffer(per[0] * n)
+            tris = np.empty((per[1] * n, 3), np.int32)
+            v0 = t0 = 0
+            for tile in tiles:
+                v, f = _surfels(tile, cfg, voxel_m, space)
+                verts[v0 : v0 + len(v)] = v
+                np.add(f, v0, out=tris[t0 : t0 + len(f)])
+                v0, t0 = v0 + len(v), t0 + len(f)
+            scene = build_scene(verts, tris, cfg.backend)
+        else:
+            from adaptlps.preprocess.embree import EmbreeScene, InstancedScene
 
+            def build(k):
+                v, f = _surfels(tiles[k], cfg, voxel_m, space)
+                verts = vertex_buffer(len(v))
+                verts[...] = v
+                return EmbreeScene(verts, f)
+
+            keys = [(map_key, cfg, voxel_m, space, i) for i in ids]
+            scene = InstancedScene(tile_scenes.scenes(keys, build))
         return cls(
-            build_scene(verts, tris, cfg.backend),
+            scene,
             _concat(tiles, "semantic", np.uint8),
             _concat(tiles, "instance", np.uint32),
             _concat(tiles, "intensity", np.float32),
@@ -273,33 +282,11 @@ class StaticScene:
             per[1],
         )
 
-    @classmethod
-    def _instanced(cls, tiles, cfg, voxel_m, ids, space, tile_scenes, triangles_per_surfel):
-        # One Embree scene per tile, kept in ``tile_scenes`` while blocks need it, and a block's
-        # scene of their instances: the next block builds only the tiles it newly reaches.
-        from adaptlps.preprocess.embree import EmbreeScene, InstancedScene, vertex_buffer
 
-        def build(k):
-            tile = tiles[k]
-            v, f = surfel_mesh(
-                tile.points,
-                tile.normal,
-                surfel_half_size(tile, cfg, voxel_m, space),
-                cfg.surfel_shape,
-            )
-            verts = vertex_buffer(len(v))
-            verts[...] = v
-            return EmbreeScene(verts, f)
-
-        parts = tile_scenes.scenes([(cfg, voxel_m, space, i) for i in ids], build)
-        return cls(
-            InstancedScene(parts),
-            _concat(tiles, "semantic", np.uint8),
-            _concat(tiles, "instance", np.uint32),
-            _concat(tiles, "intensity", np.float32),
-            ids,
-            triangles_per_surfel,
-        )
+def _surfels(tile: MapTile, cfg: RaycastConfig, voxel_m: float, space: str):
+    """A tile's surfels: vertices and triangles (``surfel_mesh``), sized for the map."""
+    half = surfel_half_size(tile, cfg, voxel_m, space)
+    return surfel_mesh(tile.points, tile.normal, half, cfg.surfel_shape)
 
 
 def _concat(tiles, name: str, dtype) -> np.ndarray:
@@ -312,20 +299,15 @@ class TileScenes:
 
     ``scenes`` drops every kept tile the new block does not use before it builds the missing
     ones, so a process holds at most one block's tiles (as ``SceneCache(1)`` holds one block).
+    ``built`` counts the tile scenes built.
     """
 
-    def __init__(self, prefix: tuple = (), store: dict | None = None):
-        self.prefix = prefix
-        self._scenes: dict = {} if store is None else store
+    def __init__(self):
+        self._scenes: dict = {}
         self.built = 0
-
-    def for_map(self, map_key: str) -> TileScenes:
-        """The same kept scenes, keyed by the map as well (tiles of other maps are dropped)."""
-        return TileScenes((map_key,), self._scenes)
 
     def scenes(self, keys: list, build) -> list:
         """The scene of each key, ``build(index)`` for those not kept; the rest are dropped."""
-        keys = [self.prefix + tuple(k) for k in keys]
         wanted = set(keys)
         for key in [k for k in self._scenes if k not in wanted]:
             del self._scenes[key]
@@ -568,7 +550,8 @@ def block_scene(
         float(static_map.group.attrs["voxel_m"]),
         ids,
         space,
-        _TILE_SCENES.for_map(map_key) if per_tile else None,
+        _TILE_SCENES if per_tile else None,
+        map_key,
     )
 
 
