@@ -82,7 +82,9 @@
         blocks built as the stage builds them (``raycast.block_scene``: instances of per-tile
         scenes, each tile built once while blocks reach it): the densest block 16.0 s and
         2.79 GB at its peak, the neighbouring block 1.4 s (it reuses the tiles they share), so
-        2 x 2.79 + 0.37 = 6.0 GB.
+        2 x 2.79 + 0.37 = 6.0 GB. With each square surfel one Embree quad instead of two
+        triangles (10.5 M faces): the densest block 11.0 s and 2.19 GB at its peak, the
+        neighbouring block 0.87 s, so 2 x 2.19 + 0.37 = 4.8 GB.
 
 Numbers go to stdout (and --json FILE).
 """
@@ -572,7 +574,8 @@ def scene_memory(args) -> dict:
             "block": list(b),
             "tiles": len(ids),
             "voxels": sizes[b],
-            "triangles": int(static.scene.n_triangles),
+            "faces": int(static.scene.n_faces),
+            "surfels": int(len(static.semantic)),
             "build_and_first_cast_s": time.perf_counter() - t,
             "rss_after_mb": current_rss_mb(),
             "peak_rss_mb": peak_rss_mb(),

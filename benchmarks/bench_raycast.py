@@ -4,7 +4,9 @@ scene, and the raycast stage against raw Embree.
     python benchmarks/bench_raycast.py [--frames 60] [--scans 40]
 
 The scene is the static map of a synthetic hdl64 sequence (data/bench, generated once by
-bench_pipeline's generator), as the raycast stage builds it: two triangles per voxel surfel.
+bench_pipeline's generator), as the raycast stage builds it: one quad per voxel surfel with the
+direct Embree backend (``embree``; ``embree-triangles`` casts the same surfels as two triangles
+each), two triangles for Open3D and embreex.
 Rays are the hdl32's (32 x 1024 per scan) from the sequence's virtual-sensor poses.
 
 Measured, single-threaded (the pipeline runs one process per core):
@@ -18,6 +20,11 @@ The direct backend (``"embree"``) builds its BVH at construction: its mesh_s hol
 Measured (2 cores, nothing else running; best of 3, 40 scans of 32,768 rays, 3.27 M triangles):
 scene build 0.81 s embree, 1.97 s Open3D (0.19 + 1.78 for its BVH), 5.22 s embreex (4.45 of it
 copying); raw 3.04, 2.51 and 2.60 M rays/s; the stage 47.7, 38.6 and 33.8 scans/s.
+
+With the surfels as quads (1.64 M; 2026-12-23, same machine, best of 3): build 0.31 s (the same
+surfels as triangles 0.64 s, Open3D 2.15 s, embreex 4.58 s); raw 3.13 M rays/s (2.85, 2.33,
+2.38); the stage 46.0 scans/s (43.4, 32.7, 31.4); rays whose nearest surfel is not Open3D's:
+58 of 1.31 M (as triangles: 30).
 """
 
 from __future__ import annotations
@@ -35,7 +42,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_pipeline import REPO, bench_config, ensure_data  # noqa: E402
 
-BACKENDS = ("embree", "open3d", "embreex")
+# Variant -> (backend, faces): the direct backend casts square surfels as one quad each (as the
+# stage does) and, for comparison, as the two triangles the other backends take.
+VARIANTS = {
+    "embree": ("embree", "quads"),
+    "embree-triangles": ("embree", "triangles"),
+    "open3d": ("open3d", "triangles"),
+    "embreex": ("embreex", "triangles"),
+}
 
 
 def main() -> None:
@@ -85,6 +99,8 @@ def main() -> None:
             tris.append(f + base)
             base += len(v)
         V, F = np.concatenate(verts), np.concatenate(tris)
+        faces = {"triangles": F, "quads": (4 * np.arange(len(V) // 4)[:, None] + np.arange(4))}
+        per_surfel = {"triangles": 2, "quads": 1}
         picks = np.linspace(0, job.n_scans - 1, min(args.scans, job.n_scans)).round().astype(int)
         dirs0 = sensor.ray_directions().reshape(-1, 3)
         ray_sets = []
@@ -95,24 +111,25 @@ def main() -> None:
             ray_sets.append((np.broadcast_to(T[:3, 3].astype(np.float32), d.shape).copy(), d))
         result = {
             "triangles": int(len(F)),
+            "surfels": int(len(faces["quads"])),
             "voxels": int(static_map.n_voxels),
             "rays_per_scan": int(len(dirs0)),
             "scans": len(picks),
         }
-        scenes, result_b = {}, {b: {} for b in BACKENDS}
+        scenes, result_b = {}, {b: {} for b in VARIANTS}
         # Every measurement is repeated, the backends interleaved, and the best kept: the
         # machine is shared and single runs vary by 2x.
         for _ in range(args.repeats):
-            for backend in BACKENDS:
+            for name, (backend, kind) in VARIANTS.items():
                 t0 = time.perf_counter()
-                scene = raycast.build_scene(V, F, backend)
+                scene = raycast.build_scene(V, faces[kind].astype(np.int32), backend)
                 t1 = time.perf_counter()
                 scene.cast(ray_sets[0][0][:1], ray_sets[0][1][:1])  # builds the BVH
                 t2 = time.perf_counter()
-                r = result_b[backend]
+                r = result_b[name]
                 r["mesh_s"] = min(r.get("mesh_s", np.inf), t1 - t0)
                 r["bvh_s"] = min(r.get("bvh_s", np.inf), t2 - t1)
-                scenes[backend] = scene
+                scenes[name] = scene
         n_rays = len(ray_sets) * len(dirs0)
         meshes = PartReader(open_store(mesh.mesh_spec(job).path))
         sem = np.concatenate([t.semantic for t in tiles])
@@ -127,19 +144,22 @@ def main() -> None:
             result_b["embreex"]["raw_run_rays_per_s"] = max(
                 result_b["embreex"].get("raw_run_rays_per_s", 0), n_rays / raw
             )
-            for backend in BACKENDS:
-                r = result_b[backend]
+            surfels = {}
+            for name, (backend, kind) in VARIANTS.items():
+                r = result_b[name]
                 c = time.perf_counter()
                 hits = 0
+                surfels[name] = []
                 for o, d in ray_sets:
-                    _, prim, _ = scenes[backend].cast(o, d)
+                    _, prim, _ = scenes[name].cast(o, d)
                     hits += int((prim >= 0).sum())
+                    surfels[name].append(np.where(prim >= 0, prim // per_surfel[kind], -1))
                 r["raw_rays_per_s"] = max(
                     r.get("raw_rays_per_s", 0), n_rays / (time.perf_counter() - c)
                 )
                 r["hit_ratio"] = hits / n_rays
                 # The stage: static + dynamic meshes + labels, per scan.
-                static = raycast.StaticScene(scenes[backend], sem, inst, inten, ())
+                static = raycast.StaticScene(scenes[name], sem, inst, inten, (), per_surfel[kind])
                 c = time.perf_counter()
                 for i in picks:
                     T_mv = T_wv[i].copy()
@@ -152,11 +172,15 @@ def main() -> None:
                 dt = time.perf_counter() - c
                 r["stage_rays_per_s"] = max(r.get("stage_rays_per_s", 0), n_rays / dt)
                 r["stage_scans_per_s"] = max(r.get("stage_scans_per_s", 0), len(picks) / dt)
-        for backend, r in result_b.items():
+        ref = np.concatenate(surfels["open3d"])
+        for name, r in result_b.items():
             r["build_s"] = r["mesh_s"] + r["bvh_s"]
-            result[backend] = r
+            r["rays_with_another_surfel_than_open3d"] = int(
+                (np.concatenate(surfels[name]) != ref).sum()
+            )
+            result[name] = r
         fastest = max(
-            BACKENDS,
+            VARIANTS,
             key=lambda b: (
                 len(ray_sets)
                 / (result[b]["build_s"] + len(ray_sets) * len(dirs0) / result[b]["raw_rays_per_s"])

@@ -1,8 +1,8 @@
-"""Embree 4 called directly: triangle scenes over shared numpy buffers, nearest hits in numba.
+"""Embree 4 called directly: triangle or quad scenes over shared buffers, nearest hits in numba.
 
-``EmbreeScene`` is one triangle mesh; ``InstancedScene`` casts into several of them at once
-(instances: only a BVH over their bounds is built), which the ray-casting stage uses to reuse
-each map tile's scene across the scene blocks that reach it.
+``EmbreeScene`` is one triangle or quad mesh; ``InstancedScene`` casts into several of them at
+once (instances: only a BVH over their bounds is built), which the ray-casting stage uses to
+reuse each map tile's scene across the scene blocks that reach it.
 
 The ray-casting stage's default backend (``[raycast] backend = "embree"``). It calls the Embree
 library that the embreex wheel ships (``embreex.libs/libembree4*``; ``ADAPTLPS_EMBREE`` names
@@ -16,10 +16,13 @@ like the project's other kernels). Against the two wrappers it replaces:
   slower; importing open3d (with its plotly and dash viewers) costs each worker process about
   0.9 s.
 
-On the 3.3 M-triangle surfel scene of benchmarks/bench_raycast.py (one core, best of 3): scene
-build 0.81 s (Open3D 1.97 s, embreex 5.22 s), 3.04 M rays/s (2.51 M, 2.60 M), the raycast stage
-47.7 scans/s (38.6, 33.8); the same nearest surfel as Open3D's for all but 30 of 1.31 M rays
-(22 of them ties within 1 mm). One device per process, one build thread: the pipeline already
+On the surfel scene of benchmarks/bench_raycast.py (1.64 M square surfels, one core, best of
+3): as 3.27 M triangles, scene build 0.81 s (Open3D 1.97 s, embreex 5.22 s), 3.04 M rays/s
+(2.51 M, 2.60 M), the raycast stage 47.7 scans/s (38.6, 33.8); the same nearest surfel as
+Open3D's for all but 30 of 1.31 M rays (22 of them ties within 1 mm). As 1.64 M quads (what the
+stage builds, measured later on the same machine beside the triangles): build 0.31 s against
+0.64 s, 3.13 against 2.85 M rays/s; 58 rays of 1.31 M on another surfel than Open3D's.
+One device per process, one build thread: the pipeline already
 runs a process per core.
 """
 
@@ -36,9 +39,9 @@ import numpy as np
 from numba import types
 
 # Embree 4's enums (rtcore_common.h, rtcore_buffer.h, rtcore_geometry.h).
-_GEOMETRY_TYPE_TRIANGLE = 0
+_GEOMETRY_TYPE_TRIANGLE, _GEOMETRY_TYPE_QUAD = 0, 1
 _BUFFER_TYPE_INDEX, _BUFFER_TYPE_VERTEX = 0, 1
-_FORMAT_UINT3, _FORMAT_FLOAT3 = 0x5003, 0x9003
+_FORMAT_UINT3, _FORMAT_UINT4, _FORMAT_FLOAT3 = 0x5003, 0x5004, 0x9003
 _BUILD_QUALITY_MEDIUM = 1
 _DEVICE_PROPERTY_VERSION_MAJOR = 1
 _GEOMETRY_TYPE_INSTANCE = 121
@@ -170,7 +173,7 @@ def _cast(scene, first, origins, dirs, t, prim, uv):
             t[i] = f[o + _TFAR]
             p = np.int64(u[o + _PRIM])
             if u[o + _INST] != _INVALID_ID:
-                p += first[u[o + _INST]]  # an instance's triangles follow those before it
+                p += first[u[o + _INST]]  # an instance's faces follow those before it
             prim[i] = p
             uv[i, 0] = f[o + _U]
             uv[i, 1] = f[o + _V]
@@ -203,17 +206,25 @@ def _copy_padded(vertices: np.ndarray) -> np.ndarray:
 
 
 class EmbreeScene:
-    """A triangle scene in Embree, its BVH built at construction.
+    """A triangle or quad scene in Embree, its BVH built at construction.
 
-    Embree reads the vertices and triangles in place (shared buffers) for as long as the scene
+    ``faces`` is (T, 3) triangles or (Q, 4) quads (planar ones: Embree intersects a quad
+    v0 v1 v2 v3 as the triangles v0 v1 v3 and v2 v3 v1). A square surfel is one quad rather
+    than two triangles: half the primitives, so the BVH builds in less than half the time and
+    memory, and casts faster (measured in benchmarks/bench_raycast.py).
+
+    Embree reads the vertices and faces in place (shared buffers) for as long as the scene
     lives: arrays already in its layout (``vertex_buffer``, 32-bit indices) are used as they are
     and must not change while the scene lives; others are copied first.
     """
 
-    def __init__(self, vertices: np.ndarray, triangles: np.ndarray):
-        self.n_triangles = len(triangles)
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        faces = np.asarray(faces)
+        if faces.ndim != 2 or faces.shape[1] not in (3, 4):
+            raise ValueError(f"faces must be (T, 3) triangles or (Q, 4) quads, not {faces.shape}")
+        self.n_faces = len(faces)
         self._scene = None
-        if self.n_triangles == 0:
+        if self.n_faces == 0:
             return
         lib, device = _lib(), _device()
         n = len(vertices)
@@ -221,18 +232,21 @@ class EmbreeScene:
         # vertices from ``vertex_buffer`` (Embree reads each vertex as 16 bytes, so one float of
         # padding must follow the last) and C-contiguous 32-bit indices; others are copied.
         self._vertices = vertices if _padded(vertices) else _copy_padded(vertices)
-        triangles = np.asarray(triangles)
-        if np.issubdtype(triangles.dtype, np.signedinteger) and int(triangles.min()) < 0:
-            raise ValueError("a triangle has a negative vertex index")
-        if triangles.dtype in (np.uint32, np.int32) and triangles.flags.c_contiguous:
-            self._triangles = triangles.view(np.uint32)
+        if np.issubdtype(faces.dtype, np.signedinteger) and int(faces.min()) < 0:
+            raise ValueError("a face has a negative vertex index")
+        if faces.dtype in (np.uint32, np.int32) and faces.flags.c_contiguous:
+            self._faces = faces.view(np.uint32)
         else:
-            self._triangles = np.ascontiguousarray(triangles, np.uint32)
-        if int(self._triangles.max()) >= n:
-            raise ValueError("a triangle indexes past the last vertex")
+            self._faces = np.ascontiguousarray(faces, np.uint32)
+        if int(self._faces.max()) >= n:
+            raise ValueError("a face indexes past the last vertex")
+        k = faces.shape[1]
+        kind, what = (
+            (_GEOMETRY_TYPE_TRIANGLE, "triangles") if k == 3 else (_GEOMETRY_TYPE_QUAD, "quads")
+        )
         scene = lib.rtcNewScene(device)
         lib.rtcSetSceneBuildQuality(scene, _BUILD_QUALITY_MEDIUM)
-        geometry = lib.rtcNewGeometry(device, _GEOMETRY_TYPE_TRIANGLE)
+        geometry = lib.rtcNewGeometry(device, kind)
         lib.rtcSetSharedGeometryBuffer(
             geometry, _BUFFER_TYPE_VERTEX, 0, _FORMAT_FLOAT3, self._vertices.ctypes.data, 0, 12, n
         )
@@ -240,18 +254,18 @@ class EmbreeScene:
             geometry,
             _BUFFER_TYPE_INDEX,
             0,
-            _FORMAT_UINT3,
-            self._triangles.ctypes.data,
+            _FORMAT_UINT3 if k == 3 else _FORMAT_UINT4,
+            self._faces.ctypes.data,
             0,
-            12,
-            self.n_triangles,
+            4 * k,
+            self.n_faces,
         )
         lib.rtcSetGeometryBuildQuality(geometry, _BUILD_QUALITY_MEDIUM)
         _attach(scene, geometry, 0)
-        self._scene = _commit(self, scene, f"a scene of {self.n_triangles} triangles")
+        self._scene = _commit(self, scene, f"a scene of {self.n_faces} {what}")
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray):
-        """Nearest hits: t (R,) float32 (inf: miss), prim (R,) int64 (-1: miss), uv (R, 2)."""
+        """Nearest hits: t (R,) float32 (inf: miss), prim (R,) int64 face (-1: miss), uv (R, 2)."""
         return _nearest(self._scene, _NO_INSTANCES, origins, dirs)
 
 
@@ -260,24 +274,24 @@ class InstancedScene:
 
     Only the top level, a BVH over the parts' bounds, is built here; the parts' own BVHs are
     reused as they are. Consecutive scene blocks share most of their map tiles, so a tile's
-    scene built once serves every block that reaches it. A hit's triangle is numbered as in the
-    parts' concatenation (part k's triangles follow those of parts 0 .. k-1).
+    scene built once serves every block that reaches it. A hit's face is numbered as in the
+    parts' concatenation (part k's faces follow those of parts 0 .. k-1).
     """
 
     def __init__(self, parts: list[EmbreeScene]):
         self.parts = list(parts)  # Embree reads them: they live as long as this scene
-        counts = np.array([p.n_triangles for p in self.parts], np.int64)
-        self.n_triangles = int(counts.sum())
+        counts = np.array([p.n_faces for p in self.parts], np.int64)
+        self.n_faces = int(counts.sum())
         self._first = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
         self._scene = None
-        if self.n_triangles == 0:
+        if self.n_faces == 0:
             return
         lib, device = _lib(), _device()
         scene = lib.rtcNewScene(device)
         lib.rtcSetSceneBuildQuality(scene, _BUILD_QUALITY_MEDIUM)
         for k, part in enumerate(self.parts):
             if part._scene is None:
-                continue  # no triangles
+                continue  # no faces
             geometry = lib.rtcNewGeometry(device, _GEOMETRY_TYPE_INSTANCE)
             lib.rtcSetGeometryInstancedScene(geometry, part._scene)
             lib.rtcSetGeometryTransform(

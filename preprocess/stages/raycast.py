@@ -77,11 +77,11 @@ class Open3DScene:
                 o3d.core.Tensor(np.ascontiguousarray(vertices, np.float32)),
                 o3d.core.Tensor(np.ascontiguousarray(triangles, np.uint32)),
             )
-        self.n_triangles = len(triangles)
+        self.n_faces = len(triangles)
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray):
         """Nearest hits: t (R,) float32 (inf: miss), prim (R,) int64 (-1: miss), uv (R, 2)."""
-        if self.n_triangles == 0 or len(dirs) == 0:
+        if self.n_faces == 0 or len(dirs) == 0:
             return _misses(len(dirs))
         rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
         out = self.scene.cast_rays(self._o3d.core.Tensor(rays), nthreads=1)
@@ -100,7 +100,7 @@ class EmbreexScene:
         from embreex.mesh_construction import TriangleMesh
 
         self.scene = rtcore_scene.EmbreeScene()
-        self.n_triangles = len(triangles)
+        self.n_faces = len(triangles)
         if len(triangles):
             TriangleMesh(
                 self.scene,
@@ -110,7 +110,7 @@ class EmbreexScene:
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray):
         """Nearest hits, as ``Open3DScene.cast``."""
-        if self.n_triangles == 0 or len(dirs) == 0:
+        if self.n_faces == 0 or len(dirs) == 0:
             return _misses(len(dirs))
         out = self.scene.run(
             np.ascontiguousarray(origins, np.float32),
@@ -145,7 +145,11 @@ def build_scene(vertices: np.ndarray, triangles: np.ndarray, backend: str = "emb
 
 
 def surfel_mesh(
-    points: np.ndarray, normals: np.ndarray, half_size: np.ndarray, shape: str = "square"
+    points: np.ndarray,
+    normals: np.ndarray,
+    half_size: np.ndarray,
+    shape: str = "square",
+    quads: bool = False,
 ):
     """Oriented surfels perpendicular to their normals.
 
@@ -156,10 +160,12 @@ def surfel_mesh(
         shape: "square" (two triangles, half edge = half_size) or "triangle" (one equilateral
             triangle whose inscribed circle has radius half_size: half the primitives, so half
             the BVH build time, for more overhang at its corners).
+        quads: a square surfel as one quad (for the direct Embree backend) instead of two
+            triangles.
 
     Returns:
-        vertices (4M or 3M, 3) float32 and triangles (2M or M, 3) int32; triangle t belongs to
-        surfel t // (2 or 1).
+        vertices (4M or 3M, 3) float32 and faces int32: triangles (2M or M, 3), face f
+        belonging to surfel f // (2 or 1), or with ``quads`` (square only) quads (M, 4).
     """
     n = np.asarray(normals, np.float32)
     # A tangent basis: any vector not parallel to n, crossed with n.
@@ -183,6 +189,8 @@ def surfel_mesh(
         [p - h * u - h * w, p + h * u - h * w, p + h * u + h * w, p - h * u + h * w], axis=1
     )
     base = 4 * np.arange(len(p), dtype=np.int32)[:, None]
+    if quads:
+        return corners.reshape(-1, 3), base + np.arange(4, dtype=np.int32)
     tri = np.concatenate([base + [0, 1, 2], base + [0, 2, 3]], axis=1).reshape(-1, 3)
     return corners.reshape(-1, 3), tri.astype(np.int32)
 
@@ -216,9 +224,12 @@ class StaticScene:
     """The static map around a stretch of trajectory, ready for ray casting.
 
     Attributes:
-        scene: the surfel scene (two triangles per surfel: triangle t is surfel t // 2).
+        scene: the surfel scene (``faces_per_surfel`` faces each: face f is surfel
+            f // faces_per_surfel).
         semantic, instance, intensity: (M,) per surfel.
         tiles: the map tiles it holds.
+        faces_per_surfel: 2 (square surfels as two triangles), 1 (as one quad: the direct
+            Embree backend; or triangle surfels).
     """
 
     scene: object
@@ -226,7 +237,7 @@ class StaticScene:
     instance: np.ndarray
     intensity: np.ndarray
     tiles: tuple[int, ...]
-    triangles_per_surfel: int = 2
+    faces_per_surfel: int = 2
 
     @classmethod
     def from_tiles(
@@ -250,23 +261,26 @@ class StaticScene:
         """
         from adaptlps.preprocess.embree import vertex_buffer
 
-        per = (4, 2) if cfg.surfel_shape == "square" else (3, 1)  # vertices, triangles a surfel
+        # Square surfels are quads where the backend takes them (direct Embree).
+        quads = cfg.backend == "embree" and cfg.surfel_shape == "square"
+        # Vertices, faces and a face's indices per surfel.
+        per = (4, 1, 4) if quads else (4, 2, 3) if cfg.surfel_shape == "square" else (3, 1, 3)
         if tile_scenes is None:
             n = sum(len(tile) for tile in tiles)
             verts = vertex_buffer(per[0] * n)
-            tris = np.empty((per[1] * n, 3), np.int32)
-            v0 = t0 = 0
+            faces = np.empty((per[1] * n, per[2]), np.int32)
+            v0 = f0 = 0
             for tile in tiles:
-                v, f = _surfels(tile, cfg, voxel_m, space)
+                v, f = _surfels(tile, cfg, voxel_m, space, quads)
                 verts[v0 : v0 + len(v)] = v
-                np.add(f, v0, out=tris[t0 : t0 + len(f)])
-                v0, t0 = v0 + len(v), t0 + len(f)
-            scene = build_scene(verts, tris, cfg.backend)
+                np.add(f, v0, out=faces[f0 : f0 + len(f)])
+                v0, f0 = v0 + len(v), f0 + len(f)
+            scene = build_scene(verts, faces, cfg.backend)
         else:
             from adaptlps.preprocess.embree import EmbreeScene, InstancedScene
 
             def build(k):
-                v, f = _surfels(tiles[k], cfg, voxel_m, space)
+                v, f = _surfels(tiles[k], cfg, voxel_m, space, quads)
                 verts = vertex_buffer(len(v))
                 verts[...] = v
                 return EmbreeScene(verts, f)
@@ -283,10 +297,10 @@ class StaticScene:
         )
 
 
-def _surfels(tile: MapTile, cfg: RaycastConfig, voxel_m: float, space: str):
-    """A tile's surfels: vertices and triangles (``surfel_mesh``), sized for the map."""
+def _surfels(tile: MapTile, cfg: RaycastConfig, voxel_m: float, space: str, quads: bool):
+    """A tile's surfels: vertices and faces (``surfel_mesh``), sized for the map."""
     half = surfel_half_size(tile, cfg, voxel_m, space)
-    return surfel_mesh(tile.points, tile.normal, half, cfg.surfel_shape)
+    return surfel_mesh(tile.points, tile.normal, half, cfg.surfel_shape, quads)
 
 
 def _concat(tiles, name: str, dtype) -> np.ndarray:
@@ -391,7 +405,7 @@ def raycast_scan(
     if static is not None and len(static.semantic):
         t, prim, _ = static.scene.cast(origins, dirs)
         hit = prim >= 0
-        surfel = prim[hit] // static.triangles_per_surfel
+        surfel = prim[hit] // static.faces_per_surfel
         best_t[hit] = t[hit]
         kind[hit] = STATIC
         semantic[hit] = static.semantic[surfel]
@@ -560,12 +574,18 @@ def block_scene(
 
 def raycast_parameters(job: Job) -> dict:
     """The raycast stage's own part of its cache key (the virtual sensor included)."""
-    return {
+    params = {
         "raycast": job.stages.raycast,
         "target": job.require_virtual_sensor().parameters(),
         # Scans per part (the key's name stays, so caches stay valid).
         "chunk_scans": job.part_scans,
     }
+    if job.stages.raycast.backend == "embree" and job.stages.raycast.surfel_shape == "square":
+        # The direct backend casts a square surfel as one quad (it was two triangles: a few
+        # rays in a million hit another surfel), so its earlier stores are recomputed; the
+        # other backends' keys stay as they were.
+        params["surfel_faces"] = "quads"
+    return params
 
 
 # The scans reach it through the map and the meshes: the data key is not an input of its own.

@@ -175,13 +175,64 @@ def test_embree_scene_uses_padded_float32_buffers_in_place():
     padded[...] = tri
     f = np.array([[0, 1, 2]], np.int32)
     scene = EmbreeScene(padded, f)
-    assert np.shares_memory(scene._vertices, padded) and np.shares_memory(scene._triangles, f)
+    assert np.shares_memory(scene._vertices, padded) and np.shares_memory(scene._faces, f)
     # A plain float32 array has no padding after its last vertex: Embree gets a copy.
     assert not np.shares_memory(EmbreeScene(tri, f)._vertices, tri)
     with pytest.raises(ValueError, match="negative"):
         EmbreeScene(tri, np.array([[0, 1, -1]]))
     t, prim, _ = scene.cast(np.zeros((1, 3), np.float32), np.array([[1.0, 0, 0]], np.float32))
     assert t[0] == pytest.approx(2.0, abs=1e-6) and prim[0] == 0
+
+
+def test_quad_surfels_hit_what_their_two_triangles_hit():
+    from adaptlps.preprocess.embree import EmbreeScene
+
+    rng = np.random.default_rng(3)
+    # Surfels apart from each other (no occlusion), facing the origin, 5-15 m away.
+    d = rng.normal(size=(300, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    keep = np.ones(len(d), bool)
+    for i in range(len(d)):  # drop directions closer than ~6 degrees to a kept one
+        keep[i] = keep[i] and not (d[:i][keep[:i]] @ d[i] > 0.995).any()
+    d = d[keep]
+    pts = (d * rng.uniform(5, 15, (len(d), 1))).astype(np.float32)
+    normals = (-d).astype(np.float32)
+    half = np.full(len(d), 0.2, np.float32)
+    v, tri = surfel_mesh(pts, normals, half, "square")
+    vq, quad = surfel_mesh(pts, normals, half, "square", quads=True)
+    assert np.array_equal(v, vq) and quad.shape == (len(d), 4) and tri.shape == (2 * len(d), 3)
+    # Rays through points inside each surfel (off its edges), and rays past every surfel.
+    a, b = rng.uniform(0.05, 0.95, (2, len(d), 1)).astype(np.float32)
+    c = vq[quad]  # (M, 4, 3) corners
+    target = c[:, 0] + a * (c[:, 1] - c[:, 0]) + b * (c[:, 3] - c[:, 0])
+    edge = c[:, 1] - c[:, 0]  # along the surfel: 0.3 m from the centre is past its edge
+    past = pts + 0.3 * edge / np.linalg.norm(edge, axis=1, keepdims=True)
+    rays = np.concatenate([target, past]).astype(np.float32)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    o = np.zeros_like(rays)
+    t2, p2, _ = EmbreeScene(v, tri).cast(o, rays)
+    t4, p4, _ = EmbreeScene(vq, quad).cast(o, rays)
+    m = len(d)
+    assert np.array_equal(p4[:m], np.arange(m)) and np.array_equal(p2[:m] // 2, np.arange(m))
+    assert np.allclose(t4[:m], t2[:m], rtol=1e-5)
+    assert (p4[m:] == p2[m:] // 2).all() and (p4[m:] == -1).mean() > 0.9
+    with pytest.raises(ValueError, match="quads"):
+        EmbreeScene(vq, quad[:, :2])
+
+
+def test_embree_scenes_of_quad_surfels_label_as_open3d_triangles():
+    # The stage casts quads with the direct backend and triangles with Open3D: same labels.
+    sensor = preset("hdl32")
+    tiles = [plane_tile(z=z, extent=10.0, label=lab) for z, lab in ((-1.7, 11), (-2.5, 12))]
+    T = np.eye(4)
+    scans = {}
+    for backend in ("embree", "open3d"):
+        scene = StaticScene.from_tiles(tiles, RaycastConfig(backend=backend), 0.1)
+        assert scene.faces_per_surfel == (1 if backend == "embree" else 2)
+        scans[backend] = raycast_scan(scene, DynamicMeshes.empty(), sensor, T, T)
+    a, b = scans["embree"], scans["open3d"]
+    assert a.mask.sum() > 1000 and np.array_equal(a.mask, b.mask)
+    assert np.array_equal(a.semantic, b.semantic) and np.allclose(a.range_m, b.range_m, atol=1e-4)
 
 
 def test_block_scenes_instance_tile_scenes_and_reuse_them():
