@@ -462,16 +462,19 @@ def voxel_normals(ijk, pts, min_neighbours, max_radius, linear_ratio=0.05):
     near = np.empty(4, np.float64)
     sector = np.empty(8, np.float64)
     lam = np.empty(3, np.float64)
+    # The last radius's neighbours (offset from voxel i, distance) for the sector pass: at most
+    # one voxel per cell of the cube.
+    nb = np.empty(((2 * max_radius + 1) ** 3, 4), np.float64)
     for i in range(m):
         ix = ijk[i, 0] - x0
         iy = ijk[i, 1] - y0
         iz = ijk[i, 2]
         n = 0
+        n_nb = 0
         is_linear = True
-        rr = 1
         for r in range(1, max_radius + 1):
-            rr = r
             n = 0
+            n_nb = 0
             sx = sy = sz = 0.0
             sxx = sxy = sxz = syy = syz = szz = 0.0
             for k in range(4):
@@ -501,6 +504,11 @@ def voxel_normals(ijk, pts, min_neighbours, max_radius, linear_ratio=0.05):
                         szz += z * z
                         if j != i:
                             d = np.sqrt(x * x + y * y + z * z)
+                            nb[n_nb, 0] = x
+                            nb[n_nb, 1] = y
+                            nb[n_nb, 2] = z
+                            nb[n_nb, 3] = d
+                            n_nb += 1
                             # Keep the 4 smallest distances (insertion into a sorted array).
                             if d < near[3]:
                                 k = 3
@@ -538,7 +546,7 @@ def voxel_normals(ijk, pts, min_neighbours, max_radius, linear_ratio=0.05):
         _smallest_eigenvector(cov, normal[i])
         if is_linear:
             continue  # no tangent plane to sort neighbours in: gap stays inf
-        # Sectors around the normal, over the final neighbourhood (radius rr).
+        # Sectors around the normal, over the final neighbourhood (the last radius's voxels).
         nxv, nyv, nzv = normal[i, 0], normal[i, 1], normal[i, 2]
         if abs(nxv) < 0.9:
             hx, hy, hz = 1.0, 0.0, 0.0
@@ -550,26 +558,11 @@ def voxel_normals(ijk, pts, min_neighbours, max_radius, linear_ratio=0.05):
         wx, wy, wz = nyv * uz - nzv * uy, nzv * ux - nxv * uz, nxv * uy - nyv * ux
         for k in range(8):
             sector[k] = np.inf
-        for cx in range(max(ix - rr, 0), min(ix + rr, nx - 1) + 1):
-            for cy in range(max(iy - rr, 0), min(iy + rr, ny - 1) + 1):
-                j0 = _first_at_or_above(ijk, start[cx, cy], stop[cx, cy], iz - rr)
-                for j in range(j0, stop[cx, cy]):
-                    dzc = ijk[j, 2] - iz
-                    if dzc < -rr:
-                        continue
-                    if dzc > rr:
-                        break
-                    if j == i:
-                        continue
-                    x = pts[j, 0] - pts[i, 0]
-                    y = pts[j, 1] - pts[i, 1]
-                    z = pts[j, 2] - pts[i, 2]
-                    a = x * ux + y * uy + z * uz
-                    b = x * wx + y * wy + z * wz
-                    k = _sector8(a, b)
-                    d = np.sqrt(x * x + y * y + z * z)
-                    if d < sector[k]:
-                        sector[k] = d
+        for q in range(n_nb):
+            x, y, z, d = nb[q, 0], nb[q, 1], nb[q, 2], nb[q, 3]
+            k = _sector8(x * ux + y * uy + z * uz, x * wx + y * wy + z * wz)
+            if d < sector[k]:
+                sector[k] = d
         sector.sort()
         gap[i] = sector[3]
     return normal, spacing, count, gap, linear
