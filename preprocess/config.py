@@ -231,7 +231,8 @@ class RaycastConfig:
     Attributes:
         backend: "embree" (Embree called directly, the fastest), "open3d" (its
             RaycastingScene) or "embreex"; the same hits up to ties between coincident surfels.
-        surfel_shape: "square" (two triangles) or "triangle" (one: half the scene build).
+        surfel_shape: "square" (two triangles; one quad with the direct Embree backend) or
+            "triangle" (one triangle: half the scene build of two, more overhang).
         target_height_m: the virtual sensor's mounting height above the road: "estimated" (from
             the target dataset's pose stage), "sensor" (the sensor's nominal mounting height) or
             a number of metres. Not ``[pose] corrected_height_m``, the corrected frame's height.

@@ -4,8 +4,9 @@ At each source pose the *target* sensor (its beam table, width, range limits, an
 height and tilt: by default those estimated from the target dataset) casts one ray per target
 pixel into
 
-- the static map, as small oriented square surfels (two triangles each) centred on the voxels,
-  perpendicular to their normals, sized by the local voxel spacing;
+- the static map, as small oriented square surfels (one quad each with the direct Embree
+  backend, two triangles with the others) centred on the voxels, perpendicular to their
+  normals, sized by the local voxel spacing;
 - the scan's dynamic-instance meshes (a small scene per scan).
 
 The nearest hit wins and carries the semantic and instance label (and the surface intensity) of
