@@ -314,6 +314,11 @@ class PartReader:
     part once (one zarr chunk of a per-scan array) instead of once per scan takes that out of
     the per-scan cost. What ``part`` returns has the layout of a part store: per-scan arrays of
     the part's scans, ragged arrays of the part's items with offsets from 0.
+
+    Only the part's own chunks are read, its offsets and counts included: a reader is opened
+    for each part a task computes, and reading every part's offsets there (one chunk per part)
+    made a 4,500-scan sequence's raycast and intensity stages quadratic in its length
+    (216 ms a reader, 30-40% of their CPU).
     """
 
     def __init__(self, group: zarr.Group):
@@ -324,12 +329,14 @@ class PartReader:
         self._arrays: dict[str, np.ndarray] = {}
         self._scans, self._items = [], {}
         self._offset, self._count = {}, {}
+        self._handles: dict[str, zarr.Array] = {}  # opened once: no metadata read per part
         for name, array in group.arrays():
+            self._handles[name] = array
             dims, attrs = _dims(array), array.attrs
             if OFFSET_ATTR in attrs:
-                self._offset[attrs[OFFSET_ATTR]] = (name, array[...])
+                self._offset[attrs[OFFSET_ATTR]] = (name, array)
             elif COUNT_ATTR in attrs:
-                self._count[attrs[COUNT_ATTR]] = (name, array[...])
+                self._count[attrs[COUNT_ATTR]] = (name, array)
             elif dims[:1] == (SCAN,):
                 self._scans.append(name)
             elif dims and dims[0] != "part":
@@ -342,12 +349,14 @@ class PartReader:
             if k >= len(self.starts) or not self.starts[k] <= index < self.stops[k]:
                 raise IndexError(f"scan {index} is in no part of {self.group.store}")
             a, b = int(self.starts[k]), int(self.stops[k])
-            arrays = {name: self.group[name][a:b] for name in self._scans}
+            h = self._handles
+            arrays = {name: h[name][a:b] for name in self._scans}
             for item, names in self._items.items():
-                (oname, offset), (cname, count) = self._offset[item], self._count[item]
-                lo, hi = int(offset[a]), int(offset[b - 1] + count[b - 1])
-                arrays[oname], arrays[cname] = offset[a:b] - lo, count[a:b]
-                arrays.update({name: self.group[name][lo:hi] for name in names})
+                (oname, offsets), (cname, counts) = self._offset[item], self._count[item]
+                offset, count = offsets[a:b], counts[a:b]
+                lo, hi = int(offset[0]), int(offset[-1] + count[-1])
+                arrays[oname], arrays[cname] = offset - lo, count
+                arrays.update({name: h[name][lo:hi] for name in names})
             self._arrays, self._start, self._stop = arrays, a, b
         return index - self._start, self._arrays
 

@@ -104,6 +104,30 @@ def test_assembled_store_has_root_arrays_over_scan(tmp_path, small_chunks):
         reader.part(12)
 
 
+def test_part_reader_reads_only_its_parts_chunks(tmp_path, small_chunks):
+    # A task reads one part of a store that has one chunk per part: reading every part's
+    # offsets made a long sequence's stages quadratic. The other parts' per-scan chunks
+    # (offsets and counts included) are garbage here, and the middle part still reads.
+    spec, calls = spec_in(tmp_path), []
+    make = compute_part(calls)
+    for a, b in RANGES:
+        run_part(spec, a, b, make(a, b))
+    before = part_arrays(spec, 5, 10)
+    out = assemble(spec, RANGES, make)
+    spoiled = 0
+    for name in ("image", "T", "frame", "point_offset", "point_count"):
+        for chunk in (spec.path / name).glob("c.*"):
+            if chunk.name.split(".")[1] in ("0", "2"):
+                chunk.unlink()  # a hard link to the part's file: write a new file instead
+                chunk.write_bytes(b"not a zstd frame")
+                spoiled += 1
+    assert spoiled == 10
+    local, arrays = PartReader(out.group).part(7)
+    assert local == 2 and arrays.keys() == before.keys()
+    for name in arrays:
+        np.testing.assert_array_equal(arrays[name], before[name], err_msg=name)
+
+
 def test_chunk_files_are_the_parts_bytes(tmp_path, small_chunks):
     spec = spec_in(tmp_path)
     make = compute_part([])
