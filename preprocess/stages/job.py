@@ -12,6 +12,7 @@ resumes part by part.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -22,6 +23,10 @@ from adaptlps.preprocess.config import DatasetConfig, StageConfigs
 from adaptlps.preprocess.stages.scans import open_sequence, where
 from adaptlps.shared.errors import AdaptLPSError
 from adaptlps.shared.sensors import SensorModel
+
+# The sequence readers this process opened (``Job.reader``), least recently used first.
+_READERS: OrderedDict = OrderedDict()
+_KEEP_READERS = 8
 
 
 @dataclass(frozen=True)
@@ -183,6 +188,21 @@ class Job:
             rings: recover the scans' rings (``scans.open_sequence``); stages that do not read
                 ``scan.ring`` pass False.
         """
+        # Each task of a stage opens its sequence, and opening one parses its pose and time
+        # files and lists its scans (tens of ms at 4,500 scans): a process keeps the readers it
+        # opened, keyed by the files' fingerprint (changed files make a new reader).
+        key = (str(self.dataset.root), self.sequence, self.data_key, labels, require_poses, rings)
+        if not self.fingerprint:
+            return self._open(labels, require_poses, rings)
+        reader = _READERS.pop(key, None)
+        if reader is None:
+            reader = self._open(labels, require_poses, rings)
+        _READERS[key] = reader
+        while len(_READERS) > _KEEP_READERS:
+            _READERS.popitem(last=False)
+        return reader
+
+    def _open(self, labels: bool, require_poses: bool, rings: bool):
         return open_sequence(
             self.dataset, self.sequence, labels=labels, require_poses=require_poses, rings=rings
         )
