@@ -39,6 +39,12 @@
         244); peak of all processes 2.11-2.21 -> 1.92-1.97 GB. (``--backend open3d`` runs the
         old one.)
 
+        With square surfels as Embree quads, the normals' sector pass from a buffer, readers kept
+        per process and part readers that read only their part (c403621) against 99c6c2a, three
+        runs of each interleaved (2 cores, nothing else running): best 7.38 -> 8.14 virtual
+        scans/s, 236 -> 216 CPU-ms a virtual scan (medians 6.99 -> 8.05 and 251 -> 223); peak of
+        all processes 1.60-1.63 -> 1.11-1.45 GB.
+
     python benchmarks/bench_pipeline.py throughput --frames 4500 --skip-stage-cpu
         The same end to end on a KITTI-00-length sequence of the synthetic world: the peak of
         all processes at once is what a 2-worker ``virtual-scans`` needs (target <= 12 GB).
@@ -48,6 +54,18 @@
         The run's times are not a throughput figure: the machine was shared, and the code of the
         pose stage changed while it ran, so the main process (started before) recomputed the
         workers' raycast and intensity parts itself; its peak includes that work.
+
+        Again on 2026-12-23 (2 cores, nothing else running; the data generated in 1,144 s):
+        at 990c571, 8.16 virtual scans/s, 220 CPU-ms a virtual scan, peak of all processes
+        2.86 GB (main process 0.94 GB, a worker 1.24 GB). Per stage, serially (``stage_cpu``),
+        CPU-ms a scan: pose 16.0 (source) and 19.3 (target), map 40.1, mesh 16.2, raycast 62.5,
+        intensity 45.1, shards 13.1: raycast and intensity cost 1.5-2x their 200-scan figures
+        because every part task read every part's offsets of its input stores and opened the
+        sequence's reader again (both grow with the sequence). With part readers that read only
+        their part and readers kept per process (c403621): 10.84 virtual scans/s, 165 CPU-ms a
+        virtual scan, peak of all processes 2.65 GB (main 0.24 GB, a worker 1.27 GB). The map
+        stage, one task per sequence, then takes 176 s of the 415 s, and the virtual shards, one
+        task per split after the last intensity part, about a minute at the end.
 
     python benchmarks/bench_pipeline.py memory [--scans 4500]
         The static map of a KITTI-00-scale sequence (4,500 hdl64 scans, ~3.7 km with loops),
