@@ -191,9 +191,9 @@ class Job:
         # Each task of a stage opens its sequence, and opening one parses its pose and time
         # files and lists its scans (tens of ms at 4,500 scans): a process keeps the readers it
         # opened, keyed by the files' fingerprint (changed files make a new reader).
-        key = (str(self.dataset.root), self.sequence, self.data_key, labels, require_poses, rings)
         if not self.fingerprint:
             return self._open(labels, require_poses, rings)
+        key = (str(self.dataset.root), self.sequence, self.data_key, labels, require_poses, rings)
         reader = _READERS.pop(key, None)
         if reader is None:
             reader = self._open(labels, require_poses, rings)
