@@ -267,7 +267,7 @@ def stage_cpu(cfg, n_virtual: int) -> dict:
     timed("pose (source)", poses.run_pose, src_jobs, poses.pose_spec, n_src)
     timed("map", aggregate.run_map, src_jobs, aggregate.map_spec, n_src)
     timed("mesh", mesh.run_mesh, src_jobs, mesh.mesh_spec, n_src)
-    raycast._SCENES.clear()
+    raycast.clear_scenes()
     timed("raycast", raycast.run_raycast, vjobs, raycast.raycast_spec, n_virtual)
     timed("intensity", intensity.run_intensity, vjobs, intensity.intensity_spec, n_virtual)
     sj = shards.ShardJob(

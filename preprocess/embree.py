@@ -22,8 +22,8 @@ On the surfel scene of benchmarks/bench_raycast.py (1.64 M square surfels, one c
 Open3D's for all but 30 of 1.31 M rays (22 of them ties within 1 mm). As 1.64 M quads (what the
 stage builds, measured later on the same machine beside the triangles): build 0.31 s against
 0.64 s, 3.13 against 2.85 M rays/s; 58 rays of 1.31 M on another surfel than Open3D's.
-One device per process, one build thread: the pipeline already
-runs a process per core.
+
+One device per process, one build thread: the pipeline already runs a process per core.
 """
 
 from __future__ import annotations

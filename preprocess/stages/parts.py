@@ -334,9 +334,9 @@ class PartReader:
             self._handles[name] = array
             dims, attrs = _dims(array), array.attrs
             if OFFSET_ATTR in attrs:
-                self._offset[attrs[OFFSET_ATTR]] = (name, array)
+                self._offset[attrs[OFFSET_ATTR]] = name
             elif COUNT_ATTR in attrs:
-                self._count[attrs[COUNT_ATTR]] = (name, array)
+                self._count[attrs[COUNT_ATTR]] = name
             elif dims[:1] == (SCAN,):
                 self._scans.append(name)
             elif dims and dims[0] != "part":
@@ -352,8 +352,8 @@ class PartReader:
             h = self._handles
             arrays = {name: h[name][a:b] for name in self._scans}
             for item, names in self._items.items():
-                (oname, offsets), (cname, counts) = self._offset[item], self._count[item]
-                offset, count = offsets[a:b], counts[a:b]
+                oname, cname = self._offset[item], self._count[item]
+                offset, count = h[oname][a:b], h[cname][a:b]
                 lo, hi = int(offset[0]), int(offset[-1] + count[-1])
                 arrays[oname], arrays[cname] = offset - lo, count
                 arrays.update({name: h[name][lo:hi] for name in names})

@@ -262,14 +262,16 @@ class StaticScene:
         """
         from adaptlps.preprocess.embree import vertex_buffer
 
-        # Square surfels are quads where the backend takes them (direct Embree).
-        quads = cfg.backend == "embree" and cfg.surfel_shape == "square"
-        # Vertices, faces and a face's indices per surfel.
-        per = (4, 1, 4) if quads else (4, 2, 3) if cfg.surfel_shape == "square" else (3, 1, 3)
+        quads = quad_surfels(cfg)
+        # Per surfel: vertices, faces, and the indices of a face.
+        if cfg.surfel_shape == "triangle":
+            n_verts, n_faces, corners = 3, 1, 3
+        else:
+            n_verts, n_faces, corners = (4, 1, 4) if quads else (4, 2, 3)
         if tile_scenes is None:
             n = sum(len(tile) for tile in tiles)
-            verts = vertex_buffer(per[0] * n)
-            faces = np.empty((per[1] * n, per[2]), np.int32)
+            verts = vertex_buffer(n_verts * n)
+            faces = np.empty((n_faces * n, corners), np.int32)
             v0 = f0 = 0
             for tile in tiles:
                 v, f = _surfels(tile, cfg, voxel_m, space, quads)
@@ -280,11 +282,8 @@ class StaticScene:
         else:
             from adaptlps.preprocess.embree import EmbreeScene, InstancedScene
 
-            def build(k):
-                v, f = _surfels(tiles[k], cfg, voxel_m, space, quads)
-                verts = vertex_buffer(len(v))
-                verts[...] = v
-                return EmbreeScene(verts, f)
+            def build(k):  # EmbreeScene copies the vertices into its padded layout
+                return EmbreeScene(*_surfels(tiles[k], cfg, voxel_m, space, quads))
 
             keys = [(map_key, cfg, voxel_m, space, i) for i in ids]
             scene = InstancedScene(tile_scenes.scenes(keys, build))
@@ -294,8 +293,13 @@ class StaticScene:
             _concat(tiles, "instance", np.uint32),
             _concat(tiles, "intensity", np.float32),
             tuple(ids),
-            per[1],
+            n_faces,
         )
+
+
+def quad_surfels(cfg: RaycastConfig) -> bool:
+    """Square surfels are cast as one quad each: the direct Embree backend takes quads."""
+    return cfg.backend == "embree" and cfg.surfel_shape == "square"
 
 
 def _surfels(tile: MapTile, cfg: RaycastConfig, voxel_m: float, space: str, quads: bool):
@@ -515,6 +519,12 @@ _SCENES = SceneCache(1)
 _TILE_SCENES = TileScenes()
 
 
+def clear_scenes() -> None:
+    """Drop every scene this process keeps (block scenes and per-tile scenes)."""
+    _SCENES.clear()
+    _TILE_SCENES.clear()
+
+
 WHOLE_MAP = "all"
 
 
@@ -559,6 +569,8 @@ def block_scene(
     """
     ids = tiles_for_block(static_map, block, cfg.scene_block_m, max_range_m + cfg.surfel_max_m)
     per_tile = cfg.backend == "embree" and block != WHOLE_MAP
+    if not per_tile:
+        _TILE_SCENES.clear()  # a previous map's block tiles (GBs) are not held meanwhile
     return StaticScene.from_tiles(
         static_map.tiles(ids),
         cfg,
@@ -581,7 +593,7 @@ def raycast_parameters(job: Job) -> dict:
         # Scans per part (the key's name stays, so caches stay valid).
         "chunk_scans": job.part_scans,
     }
-    if job.stages.raycast.backend == "embree" and job.stages.raycast.surfel_shape == "square":
+    if quad_surfels(job.stages.raycast):
         # The direct backend casts a square surfel as one quad (it was two triangles: a few
         # rays in a million hit another surfel), so its earlier stores are recomputed; the
         # other backends' keys stay as they were.

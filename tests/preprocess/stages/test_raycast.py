@@ -291,3 +291,38 @@ def test_scene_cache_evicts_before_it_builds():
     assert cache.get("a", build("x")) == "a"  # a hit builds nothing
     assert cache.get("b", build("b")) == "b"
     assert alive == ["a", "b"] and list(cache._scenes) == ["b"]
+
+
+def test_block_scenes_keep_tiles_and_a_whole_map_scene_drops_them(tmp_path):
+    import zarr
+
+    from adaptlps.preprocess.config import MapConfig
+    from adaptlps.preprocess.stages import raycast
+    from adaptlps.preprocess.stages.aggregate import StaticMap, StaticPoints, write_static_map
+
+    rng = np.random.default_rng(0)
+    xs = np.arange(0.0, 60.0, 5.0)
+    positions = np.c_[xs, np.zeros((len(xs), 2))]
+    scans = []
+    for x in xs:
+        p = np.c_[rng.uniform(-20, 20, (3000, 2)), np.full(3000, -1.5)].astype(np.float32)
+        T = np.eye(4)
+        T[0, 3] = x
+        n = len(p)
+        scans.append(
+            StaticPoints(
+                p, np.full(n, 0.3, np.float32), np.full(n, 11, np.uint8), np.zeros(n, np.uint32), T
+            )
+        )
+    group = zarr.open_group(str(tmp_path / "map.zarr"), mode="w")
+    cfg_map = MapConfig(tile_m=10.0, max_range_m=15.0)
+    write_static_map(group, scans, positions, positions[0], cfg_map, 0.0, tmp_path / "spill")
+    static_map = StaticMap(group)
+    cfg = RaycastConfig(backend="embree", scene_block_m=20.0)
+    raycast.clear_scenes()
+    block = raycast.block_scene(static_map, (1, 0), cfg, 10.0, "challenge16", "m")
+    kept = len(raycast._TILE_SCENES._scenes)
+    assert kept == len(block.tiles) > 1 and block.faces_per_surfel == 1
+    whole = raycast.block_scene(static_map, raycast.WHOLE_MAP, cfg, 10.0, "challenge16", "m")
+    assert len(whole.tiles) == len(static_map.tile_ij) and not raycast._TILE_SCENES._scenes
+    raycast.clear_scenes()
