@@ -20,8 +20,9 @@ from __future__ import annotations
 
 import shutil
 import uuid
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Iterable, Iterator, MutableMapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,11 +33,12 @@ from scipy.spatial import cKDTree
 from adaptlps.preprocess import kernels
 from adaptlps.preprocess.cache import StageOutput, StageSpec, cached_stage
 from adaptlps.preprocess.config import MapConfig
+from adaptlps.preprocess.executor import SerialExecutor
 from adaptlps.preprocess.stages.graph import SEQUENCE, Stage
 from adaptlps.preprocess.stages.job import Job
 from adaptlps.preprocess.stages.poses import STAGE as POSE_STAGE
 from adaptlps.preprocess.stages.poses import pose_spec
-from adaptlps.preprocess.stages.scans import dynamic_mask, iter_scans
+from adaptlps.preprocess.stages.scans import dynamic_mask, iter_scans, read_ahead
 from adaptlps.shared.errors import DataError
 from adaptlps.shared.sensors import SensorModel
 from adaptlps.shared.store import TMP_MARK, create_array, open_store, write_array
@@ -163,8 +165,14 @@ def aggregate_static_map(
     spill: MutableMapping | None = None,
     stats: dict | None = None,
     source_sensor: SensorModel | None = None,
+    finish_threads: int = 2,
 ) -> Iterator[MapTile]:
     """Voxelise the static points of a sequence into tiles, yielding each finished tile.
+
+    A finished tile's voxels (their reduction, normals and gaps: about half the stage's CPU)
+    are computed on ``finish_threads`` helper threads while this one goes on voxelising the
+    next scans; the kernels release the GIL, so on a sequence that the pipeline maps alone the
+    stage uses a second core. The tiles come out in the same order, with the same values.
 
     Args:
         scans: the sequence's scans in order (static points only), one per row of positions.
@@ -176,6 +184,9 @@ def aggregate_static_map(
         stats: filled with counts (scans, points, voxels, tiles, parked tiles, peak entries).
         source_sensor: the sensor that recorded the scans: its beam table sizes the surfels of
             voxels whose neighbourhood leaves the gap to the next ring open (None: spacing).
+        finish_threads: helper threads that finish tiles (0: in this thread). At most one
+            tile more than that is being finished or waits to be yielded (memory: a tile's
+            records and its voxels).
 
     Yields:
         MapTile, each once, in a deterministic order.
@@ -202,63 +213,82 @@ def aggregate_static_map(
         k = int(np.searchsorted(u, i, side="right"))
         return u[k] if k < len(u) else None
 
-    def finish(tile):
+    pool = (
+        ThreadPoolExecutor(finish_threads, thread_name_prefix="map-tiles")
+        if finish_threads > 0
+        else SerialExecutor()
+    )
+    # Tiles being finished, in the order they are yielded.
+    pending: deque[Future] = deque()
+    max_pending = finish_threads + 1
+
+    def finish(tile) -> None:
         table = open_tiles.pop(tile, None) or _Table(16)
         if tile in spill:
             table.merge(*spill.pop(tile))
         done.add(tile)
         if table.n:
-            return _finalize_tile(tile, table.entries(), cfg, positions, source_sensor)
-        return None
+            entries = table.entries()
+            pending.append(
+                pool.submit(_finalize_tile, tile, entries, cfg, positions, source_sensor)
+            )
 
-    for i, scan in enumerate(scans):
-        if i >= len(positions):
-            raise ValueError("more scans than positions")
-        # Step 1: static points within range -> voxel records grouped by tile (float64
-        # before subtracting the voxel corner, so the per-voxel offsets are exact).
-        kv, kp, values, tiles, bounds = kernels.voxelize_scan(
-            np.asarray(scan.T_map_sensor, np.float64),
-            np.asarray(scan.points, np.float32),
-            np.asarray(scan.intensity, np.float32),
-            np.asarray(scan.semantic, np.uint8),
-            np.asarray(scan.instance, np.uint32),
-            v,
-            vpt,
-            min_range_m**2,
-            cfg.max_range_m**2,
-        )
-        n_points += len(kv)
-        # Step 2: add each tile's records to its table (records keep the input order within
-        # a tile, so the sums depend on nothing but the input).
-        for t in range(len(tiles)):
-            tile = (int(tiles[t, 0]), int(tiles[t, 1]))
-            if tile in done:
-                # Only reachable through a pose outside the precomputed cover (cannot happen
-                # with points within max_range_m): refuse rather than silently drop points.
-                raise RuntimeError(f"map tile {tile} received points after it was finished")
-            table = open_tiles.get(tile)
-            if table is None:
-                table = open_tiles[tile] = _Table()
-                if tile in spill:
-                    table.merge(*spill.pop(tile))
-            a, b = bounds[t], bounds[t + 1]
-            table.add(kv[a:b], kp[a:b], values[a:b])
-        peak = max(peak, sum(t.n for t in open_tiles.values()))
-        # Step 3: finish tiles no later scan reaches; park tiles idle for a while.
-        for tile in sorted(open_tiles):
-            nxt = next_use(tile, i)
-            if nxt is None:
-                out = finish(tile)
-                if out is not None:
-                    yield out
-            elif nxt > i + PARK_AFTER_SCANS:
-                spill[tile] = open_tiles.pop(tile).entries()
-                parked += 1
-    # Tiles still open or parked: finish them in tile order.
-    for tile in sorted(set(open_tiles) | set(spill)):
-        out = finish(tile)
-        if out is not None:
-            yield out
+    def finished(wait_above: int) -> Iterator[MapTile]:
+        # The finished tiles at the head of the queue; waits while more than wait_above wait.
+        while pending and (pending[0].done() or len(pending) > wait_above):
+            yield pending.popleft().result()
+
+    try:
+        for i, scan in enumerate(scans):
+            if i >= len(positions):
+                raise ValueError("more scans than positions")
+            # Step 1: static points within range -> voxel records grouped by tile (float64
+            # before subtracting the voxel corner, so the per-voxel offsets are exact).
+            kv, kp, values, tiles, bounds = kernels.voxelize_scan(
+                np.asarray(scan.T_map_sensor, np.float64),
+                np.asarray(scan.points, np.float32),
+                np.asarray(scan.intensity, np.float32),
+                np.asarray(scan.semantic, np.uint8),
+                np.asarray(scan.instance, np.uint32),
+                v,
+                vpt,
+                min_range_m**2,
+                cfg.max_range_m**2,
+            )
+            n_points += len(kv)
+            # Step 2: add each tile's records to its table (records keep the input order within
+            # a tile, so the sums depend on nothing but the input).
+            for t in range(len(tiles)):
+                tile = (int(tiles[t, 0]), int(tiles[t, 1]))
+                if tile in done:
+                    # Only reachable through a pose outside the precomputed cover (cannot happen
+                    # with points within max_range_m): refuse rather than silently drop points.
+                    raise RuntimeError(f"map tile {tile} received points after it was finished")
+                table = open_tiles.get(tile)
+                if table is None:
+                    table = open_tiles[tile] = _Table()
+                    if tile in spill:
+                        table.merge(*spill.pop(tile))
+                a, b = bounds[t], bounds[t + 1]
+                table.add(kv[a:b], kp[a:b], values[a:b])
+            peak = max(peak, sum(t.n for t in open_tiles.values()))
+            # Step 3: finish tiles no later scan reaches; park tiles idle for a while.
+            for tile in sorted(open_tiles):
+                nxt = next_use(tile, i)
+                if nxt is None:
+                    finish(tile)
+                elif nxt > i + PARK_AFTER_SCANS:
+                    spill[tile] = open_tiles.pop(tile).entries()
+                    parked += 1
+            yield from finished(max_pending)
+        # Tiles still open or parked: finish them in tile order.
+        for tile in sorted(set(open_tiles) | set(spill)):
+            finish(tile)
+            yield from finished(max_pending)
+        yield from finished(0)
+    finally:
+        # A consumer that stops early (or an error) leaves no thread running.
+        pool.shutdown(wait=True, cancel_futures=True)
     stats.update(
         n_scans=len(positions),
         n_points=n_points,
@@ -556,7 +586,7 @@ def run_map(job: Job) -> StageOutput:
         )
         return write_static_map(
             group,
-            scans(),
+            read_ahead(scans()),
             T_map[:, :3, 3],
             origin,
             cfg,

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+import queue
+import threading
 import warnings
 from collections.abc import Iterable, Iterator
 from functools import lru_cache
@@ -94,6 +96,50 @@ def iter_scans(
     """``(index, scan)`` for scans ``[start, stop)``, checked by ``read_scan``."""
     for i in range(start, stop):
         yield i, read_scan(reader, i, dataset, sequence, labels)
+
+
+def read_ahead(items: Iterable, depth: int = 2) -> Iterator:
+    """The items of ``items``, produced by a helper thread up to ``depth`` items ahead.
+
+    Reading a scan (its files, label mapping, masks: numpy and I/O, which release the GIL)
+    then overlaps the consumer's work on the previous one. An exception of ``items`` is raised
+    here, at the item it failed on; a consumer that stops early stops the thread.
+    """
+    end = object()
+    q: queue.Queue = queue.Queue(maxsize=max(depth, 1))
+    stop = threading.Event()
+
+    def put(entry) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(entry, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for item in items:
+                if not put((item, None)):
+                    return
+            put((end, None))
+        except BaseException as e:  # noqa: BLE001 - re-raised in the consumer
+            put((end, e))
+
+    thread = threading.Thread(target=produce, name="read-ahead", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item, error = q.get()
+            if item is end:
+                if error is not None:
+                    raise error
+                return
+            yield item
+    finally:
+        stop.set()
+        thread.join()
 
 
 def dynamic_mask(scan: Scan, mode: str, space_name: str) -> np.ndarray:

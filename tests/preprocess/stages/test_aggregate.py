@@ -114,6 +114,47 @@ def test_parked_tiles_give_the_same_map():
         assert np.allclose(a[k].points, b[k].points, atol=1e-5)
 
 
+def test_tiles_finished_on_threads_equal_tiles_finished_in_order():
+    # A drive that finishes tiles as it goes, parks some and comes back: the helper threads
+    # must yield the same tiles in the same order with the same values as the serial pass.
+    cfg = MapConfig(voxel_m=0.5, tile_m=10, max_range_m=12)
+    xs = np.r_[np.arange(0, 120, 2.0), np.arange(118, 40, -2.0)]
+    pos = np.c_[xs, np.zeros_like(xs), np.zeros_like(xs)]
+    scans = [plane_scan(x, n=3000, seed=i) for i, x in enumerate(xs)]
+    out = {}
+    for threads in (0, 1, 3):
+        stats = {}
+        out[threads] = list(
+            aggregate_static_map(iter(scans), pos, cfg, 0.0, None, stats, finish_threads=threads)
+        )
+        assert stats["parked_tiles"] > 0
+    ref = out[0]
+    assert len(ref) > 5
+    for threads in (1, 3):
+        assert [t.ij for t in out[threads]] == [t.ij for t in ref]
+        for a, b in zip(out[threads], ref, strict=True):
+            for name in ("points", "normal", "intensity", "semantic", "instance", "count"):
+                assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_an_error_finishing_a_tile_is_raised_and_no_thread_is_left(monkeypatch):
+    import threading
+
+    import adaptlps.preprocess.stages.aggregate as agg
+
+    def broken(tile, *args):
+        raise FloatingPointError(f"tile {tile}")
+
+    monkeypatch.setattr(agg, "_finalize_tile", broken)
+    cfg = MapConfig(voxel_m=0.5, tile_m=10, max_range_m=12)
+    pos = np.c_[np.arange(0, 40, 2.0), np.zeros(20), np.zeros(20)]
+    scans = [plane_scan(x, n=2000, seed=i) for i, x in enumerate(pos[:, 0])]
+    before = threading.active_count()
+    with pytest.raises(FloatingPointError, match="tile"):
+        list(aggregate_static_map(iter(scans), pos, cfg, 0.0, finish_threads=2))
+    assert threading.active_count() == before
+
+
 def test_tile_cover_is_a_disc():
     cover = tile_cover(np.array([[5.0, 5.0]]), 12.0, 10.0)[0]
     assert {tuple(t) for t in cover} >= {(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)}
