@@ -150,6 +150,26 @@ def run_task(fn: Callable, *args):
 
 
 @dataclass(frozen=True)
+class Timed:
+    """A task's outcome (its result or ``Failure``) and the CPU seconds it cost."""
+
+    result: object
+    cpu_s: float
+
+
+def run_timed(fn: Callable, *args) -> Timed:
+    """``run_task``, and the CPU time of this process (every thread) while it ran.
+
+    Exact where the process runs one task at a time, as a pool worker or this process does
+    (the stages' own threads, zarr's and the map's, are counted); a Dask worker running tasks
+    on several threads at once counts their time in each.
+    """
+    cpu = time.process_time()
+    result = run_task(fn, *args)
+    return Timed(result, time.process_time() - cpu)
+
+
+@dataclass(frozen=True)
 class Failure:
     """A project error raised by a task, as plain data: its type's name and arguments."""
 

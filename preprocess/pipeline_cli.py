@@ -108,7 +108,8 @@ def _summary(report, seconds: float) -> str:
         lines.append(
             f"  {stage:24s} {report.computed[stage]:5d} task(s) run, "
             f"{report.skipped.get(stage, 0):4d} output(s) cached, "
-            f"{report.seconds.get(stage, 0):7.1f} s"
+            f"{report.seconds.get(stage, 0):7.1f} s, "
+            f"{report.cpu_seconds.get(stage, 0):7.1f} CPU-s"
         )
     if report.mounting:
         m = report.mounting

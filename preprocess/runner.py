@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass, field
 from tqdm.auto import tqdm
 
 from adaptlps.preprocess.config import DatasetConfig, PairConfig, PipelineConfig, StageConfigs
-from adaptlps.preprocess.executor import Failure, SerialExecutor, run_task
+from adaptlps.preprocess.executor import Failure, SerialExecutor, Timed, run_timed
 from adaptlps.preprocess.stages import aggregate, intensity, mesh, poses, raycast, returns, shards
 from adaptlps.preprocess.stages.graph import PART, SEQUENCE, Stage, topological
 from adaptlps.preprocess.stages.job import Job, VirtualSensor
@@ -90,11 +90,17 @@ class Task:
 
 @dataclass
 class Report:
-    """What a run did: tasks per stage computed (or found cached), and seconds per stage."""
+    """What a run did: tasks per stage computed (or found cached), and its time per stage.
+
+    ``seconds`` is a stage's wall-clock span (its first task's start to its last task's end;
+    stages overlap), ``cpu_seconds`` the CPU its tasks cost, every process together (the
+    assembly of per-part stages, done in the main process, included).
+    """
 
     computed: dict[str, int] = field(default_factory=dict)
     skipped: dict[str, int] = field(default_factory=dict)
     seconds: dict[str, float] = field(default_factory=dict)
+    cpu_seconds: dict[str, float] = field(default_factory=dict)
     outputs: list[str] = field(default_factory=list)
     mounting: dict | None = None
 
@@ -292,9 +298,11 @@ class Pipeline:
         first: dict[str, float] = {}
         last: dict[str, float] = {}
 
-        def finished(t: Task, result) -> None:
-            if isinstance(result, Failure):
-                result.raise_()
+        def finished(t: Task, timed: Timed) -> None:
+            if isinstance(timed.result, Failure):
+                timed.result.raise_()
+            cpu = self.report.cpu_seconds
+            cpu[t.stage] = cpu.get(t.stage, 0.0) + timed.cpu_s
             done.add(t.key)
             if not t.local:
                 bars[t.stage].update(t.units)
@@ -310,10 +318,10 @@ class Pipeline:
                         if all(d in done or d not in keys for d in t.deps):
                             del pending[key]
                             if t.local:
-                                finished(t, run_task(t.fn, *t.args))
+                                finished(t, run_timed(t.fn, *t.args))
                             else:
                                 first.setdefault(t.stage, time.perf_counter())
-                                running[self.executor.submit(run_task, t.fn, *t.args)] = t
+                                running[self.executor.submit(run_timed, t.fn, *t.args)] = t
                             progressed = True
                 if not running:
                     if pending:

@@ -75,6 +75,15 @@ def test_writes_virtual_target_and_source_stores(baseline):
     assert tg.attrs["sequences"] == ["00"] and np.all(tg["frame"][:] == np.arange(4))
 
 
+def test_the_report_counts_each_computed_stages_cpu(baseline):
+    _, report = baseline
+    computed = {name for name, n in report.computed.items() if n}
+    assert computed >= {"pose", "map", "mesh", "raycast@b", "intensity@b", "shards"}
+    assert all(report.cpu_seconds.get(name, 0) > 0 for name in computed)
+    # A stage's CPU in one process cannot exceed its wall-clock span by much (serial run).
+    assert report.cpu_seconds["map"] < 2.5 * report.seconds["map"] + 0.5
+
+
 def test_stores_open_with_xarray(baseline):
     xr = pytest.importorskip("xarray")
     out, _ = baseline
@@ -126,7 +135,7 @@ def test_raycast_tasks_of_consecutive_parts_give_the_same_scans(baseline, tmp_pa
     p = Pipeline(cfg, ex, progress=False)
     assert p.workers == 2
     report = p.virtual_scans(cfg.pair())
-    batches = [a for name, a in ex.calls if name == "run_task" and a[0] is run_raycast_parts]
+    batches = [a for name, a in ex.calls if name == "run_timed" and a[0] is run_raycast_parts]
     # 3 parts of one sequence, two workers: a task of 2 consecutive parts and a task of 1.
     assert [len(a[2]) for a in batches] == [2, 1] and batches[0][2][0][1] == batches[0][2][1][0]
     assert report.computed["raycast@b"] == 3  # counted in parts
