@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from adaptlps.shared.geometry import make_pose, rotation_aligning
+from adaptlps.shared.geometry import make_pose, rotation_aligning, row_norms
 
 
 @dataclass(frozen=True)
@@ -218,7 +218,7 @@ def beam_elevations_from_rings(points: np.ndarray, ring: np.ndarray, min_range_m
         (R,) float64 degrees ordered by ring index (ring 0 first); NaN for rings with no point.
     """
     ring = np.asarray(ring).astype(np.int64)
-    r = np.linalg.norm(points, axis=1)
+    r = row_norms(points)
     ok = r >= min_range_m
     el = np.degrees(np.arcsin(np.clip(points[ok, 2] / r[ok], -1, 1)))
     return _group_medians(ring[ok], el, int(ring.max()) + 1 if ring.size else 0)
@@ -258,7 +258,7 @@ def beam_elevations_from_order(points: np.ndarray, min_range_m: float = 1.0) -> 
         (R,) float64 degrees, R = the number of rings found by ``unfold_scan_rows``.
     """
     ring = unfold_scan_rows(points)
-    r = np.linalg.norm(points, axis=1)
+    r = row_norms(points)
     ok = r >= min_range_m
     el = np.degrees(np.arcsin(np.clip(points[ok, 2] / r[ok], -1, 1)))
     return _group_medians(ring[ok], el, int(ring.max()) + 1 if ring.size else 0)
@@ -356,7 +356,7 @@ def fit_optical_centre(
         The CentreFit; ``offset_m`` 0 when fewer than 100 returns are usable.
     """
     pts = np.asarray(points, np.float64)
-    r = np.linalg.norm(pts, axis=1)
+    r = row_norms(pts)
     pts = pts[(r >= min_range_m) & (r <= max_range_m)]
     if len(pts) > max_points:
         rng = np.random.default_rng(seed)

@@ -41,6 +41,7 @@ from adaptlps.preprocess.datasets.base import (
 )
 from adaptlps.shared.errors import ConfigError, DataError
 from adaptlps.shared.estimation import unfold_scan_rows
+from adaptlps.shared.geometry import row_norms
 from adaptlps.shared.labels import label_map
 from adaptlps.shared.scan import Scan
 
@@ -73,7 +74,7 @@ def unfolded_rings(points: np.ndarray, beams: int = BEAMS) -> np.ndarray | None:
     top_first = unfold_scan_rows(points)
     if int(top_first[-1]) + 1 != beams:  # the index never falls: the last point has the max
         return None
-    r = np.linalg.norm(points, axis=1)
+    r = row_norms(points)
     ok = r > 1.0
     counts = np.bincount(top_first[ok], minlength=beams)
     if (counts == 0).any():

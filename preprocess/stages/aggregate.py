@@ -40,6 +40,7 @@ from adaptlps.preprocess.stages.poses import STAGE as POSE_STAGE
 from adaptlps.preprocess.stages.poses import pose_spec
 from adaptlps.preprocess.stages.scans import dynamic_mask, iter_scans, read_ahead
 from adaptlps.shared.errors import DataError
+from adaptlps.shared.geometry import row_norms
 from adaptlps.shared.sensors import SensorModel
 from adaptlps.shared.store import TMP_MARK, create_array, open_store, write_array
 
@@ -373,7 +374,7 @@ def _normals(
     # occlusion is not known here). Sign only for oriented normals (surfels are two-sided).
     _, nearest = cKDTree(positions).query(pts)
     view = positions[nearest] - pts
-    rng = np.maximum(np.linalg.norm(view, axis=1), 1e-9)
+    rng = np.maximum(row_norms(view), 1e-9)
     view /= rng[:, None]
     normal[linear] = view[linear]
     flip = (normal * view).sum(axis=1) < 0

@@ -31,6 +31,7 @@ from adaptlps.preprocess.stages.parts import (
     write_scans,
 )
 from adaptlps.preprocess.stages.scans import dynamic_mask, iter_scans
+from adaptlps.shared.geometry import row_norms
 
 # 2: one store: root arrays over scan and flat vertex/triangle/sample dims (stages.parts).
 VERSION = 2
@@ -80,7 +81,7 @@ class DynamicMeshes:
 
 def _triangulate(points: np.ndarray) -> np.ndarray:
     """Delaunay triangles (local indices) of points in the sensor's (azimuth, elevation) plane."""
-    r = np.linalg.norm(points, axis=1)
+    r = row_norms(points)
     az = np.arctan2(points[:, 1], points[:, 0])
     # Unwrap around the instance's mean direction so an object behind the sensor (azimuth
     # +-pi) is not split in two.
@@ -100,7 +101,7 @@ def _keep_triangles(points: np.ndarray, tri: np.ndarray, cfg: MeshConfig) -> np.
     points = np.ascontiguousarray(points, np.float64)
     return kernels.keep_triangles(
         points,
-        np.linalg.norm(points, axis=1),
+        row_norms(points),
         np.ascontiguousarray(tri, np.int32),
         cfg.depth_gap_m,
         cfg.depth_gap_ratio,

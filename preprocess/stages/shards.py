@@ -38,6 +38,7 @@ from adaptlps.preprocess.stages.poses import pose_spec
 from adaptlps.preprocess.stages.raycast import STAGE as RAYCAST_STAGE
 from adaptlps.preprocess.stages.raycast import VirtualScan, raycast_spec, virtual_scan_of
 from adaptlps.preprocess.stages.scans import iter_scans
+from adaptlps.shared.geometry import row_norms
 from adaptlps.shared.range_image import build_range_image
 from adaptlps.shared.scan import Scan
 from adaptlps.shared.sensors import SensorModel
@@ -76,7 +77,7 @@ def virtual_image(
     pts = vs.points(sensor)[mask]
     out = kernels.transform_f64(np.asarray(T_out_virtual, np.float64), pts).astype(np.float32)
     image = np.zeros((5, H, W), np.float32)
-    image[0][mask] = np.linalg.norm(out, axis=1)
+    image[0][mask] = row_norms(out)
     image[1:4, mask] = out.T
     image[4][mask] = intensity[mask]
     return image, mask, np.where(mask, vs.semantic, 0), np.where(mask, vs.instance, 0)
@@ -111,7 +112,7 @@ def scan_image(scan: Scan, sensor: SensorModel, T_out_sensor: np.ndarray):
         sensor.min_range_m,
         sensor.max_range_m,
     )
-    out_range = np.linalg.norm(out, axis=1).astype(np.float32)
+    out_range = row_norms(out).astype(np.float32)
     # The nearest point of each pixel is chosen by its measured range; the channel holds its
     # range in the output frame.
     ri.image[0][ri.mask] = out_range[ri.point_index[ri.mask]]
