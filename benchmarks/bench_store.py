@@ -22,13 +22,18 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec, ZstdCodec
 
+from adaptlps.shared.store import compressors_for
+
 REPO = Path(__file__).resolve().parents[1]
 ARRAYS = ("range_image", "mask", "semantic", "instance")
 
+# A list of codecs for every array, or a function of the array's dtype.
 CODECS = {
     "zstd level 3 (zarr's default)": "auto",
-    "zstd level 1 (adaptlps)": [ZstdCodec(level=1)],
+    "zstd level 1": [ZstdCodec(level=1)],
     "blosc lz4 bitshuffle": [BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle")],
+    "blosc lz4 shuffle": [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")],
+    "by dtype (adaptlps)": compressors_for,
     "none": None,
 }
 
@@ -46,7 +51,11 @@ def one(data: dict[str, np.ndarray], compressors, block: bool) -> dict:
         g = zarr.open_group(str(tmp), mode="w")
         arrays = {
             k: g.create_array(
-                k, shape=a.shape, chunks=(1, *a.shape[1:]), dtype=a.dtype, compressors=compressors
+                k,
+                shape=a.shape,
+                chunks=(1, *a.shape[1:]),
+                dtype=a.dtype,
+                compressors=compressors(a.dtype) if callable(compressors) else compressors,
             )
             for k, a in data.items()
         }

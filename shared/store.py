@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 import zarr
-from zarr.codecs import ZstdCodec
+from zarr.codecs import BloscCodec, ZstdCodec
 
 from adaptlps.shared.errors import DataError
 from adaptlps.shared.jsonio import to_jsonable
@@ -54,6 +54,19 @@ CHANNELS = ("range", "x", "y", "z", "intensity")
 ROLES = ("virtual", "target", "source")
 TMP_MARK = ".tmp-"
 COMPRESSION_LEVEL = 1  # zstd
+
+
+def compressors_for(dtype) -> list:
+    """The codec of an array of ``dtype``: byte-shuffled lz4 for floats, zstd level 1 else.
+
+    Shuffled lz4 writes a shard scan's range image in 0.4x the CPU of zstd level 1 and reads it
+    in 0.25-0.65x, at the same or a better ratio (a 64x1024 source scan 1.31 against 4.50 ms
+    to encode, 1.40x against 1.39x; a 32x1024 virtual one 1.01 against 2.52 ms, 1.59x against
+    1.48x); labels and masks compress 2-5x better with zstd (``benchmarks/bench_store.py``).
+    """
+    if np.issubdtype(np.dtype(dtype), np.floating):
+        return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")]
+    return [ZstdCodec(level=COMPRESSION_LEVEL)]
 
 
 # --- provenance ----------------------------------------------------------------------------------
@@ -204,10 +217,11 @@ def create_array(
     chunks: Sequence[int] | None = None,
     fill_value=0,
 ) -> zarr.Array:
-    """Create a compressed array with named dimensions.
+    """Create a compressed array with named dimensions (``compressors_for`` its dtype).
 
-    Compression is zstd at level 1: the same size as zarr's default level (3) on range images
-    (448 against 443 KB per 32x1024 scan) at 70% of its write time (benchmarks/bench_store.py).
+    zstd at level 1 gives the same size as zarr's default level (3) on range images (448
+    against 443 KB per 32x1024 scan) at 70% of its write time; floats take shuffled lz4
+    (benchmarks/bench_store.py).
     """
     if len(dims) != len(shape):
         raise ValueError(f"{name}: {len(dims)} dimension names for a {len(shape)}-d array")
@@ -220,7 +234,7 @@ def create_array(
         dtype=dtype,
         dimension_names=list(dims),
         fill_value=fill_value,
-        compressors=[ZstdCodec(level=COMPRESSION_LEVEL)],
+        compressors=compressors_for(dtype),
     )
 
 

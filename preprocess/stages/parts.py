@@ -36,7 +36,6 @@ from pathlib import Path
 
 import numpy as np
 import zarr
-from zarr.codecs import ZstdCodec
 
 from adaptlps.preprocess.cache import (
     StageOutput,
@@ -45,7 +44,7 @@ from adaptlps.preprocess.cache import (
     remove_parts,
 )
 from adaptlps.shared.errors import AdaptLPSError
-from adaptlps.shared.store import COMPRESSION_LEVEL
+from adaptlps.shared.store import compressors_for
 
 SCAN = "scan"
 # Items per zarr chunk of a ragged array (vertices, triangles, samples): 64k vertices are 768 kB
@@ -87,10 +86,11 @@ def run_part(
 
 
 def _create(group: zarr.Group, name: str, shape, dtype, dims, chunks, attrs=None) -> zarr.Array:
-    # As shared.store.create_array (zstd, named dims), but the chunks are kept as given even where
-    # they exceed the shape: a part's chunks must be the assembled array's. Chunk files are named
-    # c.0.0.0, not c/0/0/0: one folder per array, not one per chunk row (removing a part's
-    # folders, 2.5 ms each on an overlay file system, was half the assembly's time).
+    # As shared.store.create_array (its codecs, named dims), but the chunks are kept as given
+    # even where they exceed the shape: a part's chunks must be the assembled array's. Chunk
+    # files are named c.0.0.0, not c/0/0/0: one folder per array, not one per chunk row
+    # (removing a part's folders, 2.5 ms each on an overlay file system, was half the
+    # assembly's time).
     return group.create_array(
         name,
         shape=tuple(int(s) for s in shape),
@@ -98,7 +98,7 @@ def _create(group: zarr.Group, name: str, shape, dtype, dims, chunks, attrs=None
         dtype=dtype,
         dimension_names=list(dims),
         fill_value=0,
-        compressors=[ZstdCodec(level=COMPRESSION_LEVEL)],
+        compressors=compressors_for(dtype),
         chunk_key_encoding={"name": "default", "separator": "."},
         attributes=dict(attrs or {}),
     )
