@@ -240,7 +240,10 @@ def unfold_scan_rows(points: np.ndarray, min_ring_points: int = 64) -> np.ndarra
     Returns:
         (N,) int32 ring index, 0 = the top beam.
     """
-    az = np.degrees(np.arctan2(points[:, 1], points[:, 0])) % 360.0
+    az = np.degrees(np.arctan2(points[:, 1], points[:, 0]))
+    # In [0, 360): what `% 360.0` gives (fmod keeps |az| < 360 as it is, then 360 is added to a
+    # negative one), without its division: a third of the unfolding's time.
+    az = np.where(az < 0, az + 360.0, az)
     starts = np.flatnonzero(np.diff(az) < -300.0) + 1
     bounds = np.concatenate([[0], starts, [len(points)]])
     long_enough = np.diff(bounds) >= min_ring_points

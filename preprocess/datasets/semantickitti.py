@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from adaptlps.preprocess.datasets.base import (
@@ -41,7 +42,6 @@ from adaptlps.preprocess.datasets.base import (
 )
 from adaptlps.shared.errors import ConfigError, DataError
 from adaptlps.shared.estimation import unfold_scan_rows
-from adaptlps.shared.geometry import row_norms
 from adaptlps.shared.labels import label_map
 from adaptlps.shared.scan import Scan
 
@@ -74,15 +74,29 @@ def unfolded_rings(points: np.ndarray, beams: int = BEAMS) -> np.ndarray | None:
     top_first = unfold_scan_rows(points)
     if int(top_first[-1]) + 1 != beams:  # the index never falls: the last point has the max
         return None
-    r = row_norms(points)
-    ok = r > 1.0
-    counts = np.bincount(top_first[ok], minlength=beams)
+    counts, sums = _ring_sine_sums(top_first, np.asarray(points), beams)
     if (counts == 0).any():
         return None
-    mean_sin = np.bincount(top_first[ok], points[ok, 2] / r[ok], minlength=beams) / counts
-    if not (np.diff(mean_sin) < 0).all():
+    if not (np.diff(sums / counts) < 0).all():
         return None
     return (beams - 1 - top_first).astype(np.int16)
+
+
+@numba.njit(cache=True, nogil=True)
+def _ring_sine_sums(ring, points, beams):
+    # Per ring, over returns farther than 1 m: their count and the sum of their sin(elevation)
+    # z / r, summed in point order in float64 (what np.bincount with weights does), with r and
+    # z / r in the points' own precision as numpy computes them. One pass, no masked copies.
+    counts = np.zeros(beams, np.int64)
+    sums = np.zeros(beams, np.float64)
+    for i in range(len(ring)):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        r = np.sqrt(x * x + y * y + z * z)
+        if r > 1.0:
+            k = ring[i]
+            counts[k] += 1
+            sums[k] += np.float64(z / r)
+    return counts, sums
 
 
 def _sequences_dir(root: Path) -> Path:

@@ -169,3 +169,40 @@ def test_rings_fall_back_to_none_when_the_order_is_lost(real_data):
     swapped = np.concatenate([scan.points[scan.ring > 41], scan.points[a], scan.points[b],
                               scan.points[scan.ring < 40]])  # fmt: skip
     assert unfolded_rings(swapped) is None
+
+
+def _unfold_reference(points, min_ring_points=64):
+    # The unfolding as first written in numpy (% 360, masked bincounts): the kernel must agree.
+    az = np.degrees(np.arctan2(points[:, 1], points[:, 0])) % 360.0
+    bounds = np.concatenate([[0], np.flatnonzero(np.diff(az) < -300.0) + 1, [len(points)]])
+    long_enough = np.diff(bounds) >= min_ring_points
+    long_enough[0] = True
+    ring = np.zeros(len(points), np.int32)
+    ring[bounds[:-1][long_enough][1:]] = 1
+    top_first = np.cumsum(ring, dtype=np.int32)
+    if len(points) < 64 or top_first[-1] != 63:
+        return top_first, None
+    r = np.linalg.norm(points, axis=1)
+    ok = r > 1.0
+    counts = np.bincount(top_first[ok], minlength=64)
+    if (counts == 0).any():
+        return top_first, None
+    mean_sin = np.bincount(top_first[ok], points[ok, 2] / r[ok], minlength=64) / counts
+    if not (np.diff(mean_sin) < 0).all():
+        return top_first, None
+    return top_first, (63 - top_first).astype(np.int16)
+
+
+@pytest.mark.parametrize("seq", ["00", "08"])
+def test_unfolding_equals_the_numpy_reference(real_data, seq):
+    _, scan = _read_real(real_data, seq)
+    rng = np.random.default_rng(1)
+    p = scan.points
+    wide = np.c_[p, np.ones(len(p), np.float32)]
+    for pts in (p, wide[:, :3], p.astype(np.float64), p[::2], p[rng.permutation(len(p))], p[:50]):
+        top_first, ring = _unfold_reference(pts)
+        np.testing.assert_array_equal(unfold_scan_rows(pts), top_first)
+        got = unfolded_rings(pts)
+        assert (got is None) == (ring is None)
+        if ring is not None:
+            np.testing.assert_array_equal(got, ring)
