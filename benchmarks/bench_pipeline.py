@@ -67,6 +67,19 @@
         stage, one task per sequence, then takes 176 s of the 415 s, and the virtual shards, one
         task per split after the last intensity part, about a minute at the end.
 
+        On 2026-12-24 (2 cores, nothing else running), one run of each back to back: 4c9ee81
+        428.3 s, 10.51 virtual scans/s, 171.3 CPU-ms a virtual scan (peak of all processes
+        2.62 GB); with the map's tiles finished on helper threads and its scans read ahead,
+        ``row_norms``, the unfolded rings in numba and lz4 for float arrays (c53fef3 + 008d98a)
+        387.9 s, 11.60 virtual scans/s, 155.3 CPU-ms (2.84 GB). The run's own CPU per stage
+        (``stage_cpu_ms_per_virtual_scan_in_run``, from ``Report.cpu_seconds``): pose 14.0,
+        map 39.2, mesh 15.8, raycast 37.0, intensity 17.3, shards 30.5 (all three stores; the
+        source store, 64x1024 images of scans read with their unfolded rings, is most of it:
+        about 40 of these 50 ms before the changes). The run is CPU-bound (155 CPU-ms at
+        2 cores is 12.9 scans/s): the map on a second core shortens the map stage (180.6 ->
+        130.4 s of wall clock here) but the source shards and the mesh parts already filled
+        that core, so only less CPU makes it faster.
+
     python benchmarks/bench_pipeline.py memory [--scans 4500]
         The static map of a KITTI-00-scale sequence (4,500 hdl64 scans, ~3.7 km with loops),
         scans synthesised on the fly (ground and building walls along a winding road, hit by
@@ -102,7 +115,10 @@
         2.79 GB at its peak, the neighbouring block 1.4 s (it reuses the tiles they share), so
         2 x 2.79 + 0.37 = 6.0 GB. With each square surfel one Embree quad instead of two
         triangles (10.5 M faces): the densest block 11.0 s and 2.19 GB at its peak, the
-        neighbouring block 0.87 s, so 2 x 2.19 + 0.37 = 4.8 GB.
+        neighbouring block 0.87 s, so 2 x 2.19 + 0.37 = 4.8 GB. With the map's finished tiles
+        reduced on two helper threads (8bdc20b), the map stage of this world takes 216 s instead
+        of 348 (the same 47.2 M voxels, bit for bit) and peaks at 1.81 GB instead of 1.46 (tiles
+        in flight): below a scene worker's 2.19, so the 2-worker need stays 4.8 GB.
 
 Numbers go to stdout (and --json FILE).
 """
@@ -228,6 +244,10 @@ def throughput(args) -> dict:
             "cpu_ms_per_virtual_scan": cpu * 1000 / args.frames,
             "idle_machine_estimate_scans_per_s": args.frames / (cpu / max(args.workers, 1)),
             "stage_wall_s": report.seconds,
+            # The CPU each stage's tasks cost in the run itself (every process), per virtual scan.
+            "stage_cpu_ms_per_virtual_scan_in_run": {
+                k: v * 1000 / args.frames for k, v in report.cpu_seconds.items()
+            },
             "peak_rss_parent_mb": peak_rss_mb(),
             "peak_rss_worker_mb": children,
             # What the run held at once (main process and workers), sampled every 0.5 s.
