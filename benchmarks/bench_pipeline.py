@@ -70,15 +70,15 @@
         On 2026-12-24 (2 cores, nothing else running), one run of each back to back: 4c9ee81
         428.3 s, 10.51 virtual scans/s, 171.3 CPU-ms a virtual scan (peak of all processes
         2.62 GB); with the map's tiles finished on helper threads and its scans read ahead,
-        ``row_norms``, the unfolded rings in numba and lz4 for float arrays (c53fef3 + 008d98a)
+        ``row_norms``, the unfolded rings in numba and lz4 for float arrays (008d98a)
         387.9 s, 11.60 virtual scans/s, 155.3 CPU-ms (2.84 GB). The run's own CPU per stage
         (``stage_cpu_ms_per_virtual_scan_in_run``, from ``Report.cpu_seconds``): pose 14.0,
         map 39.2, mesh 15.8, raycast 37.0, intensity 17.3, shards 30.5 (all three stores; the
         source store, 64x1024 images of scans read with their unfolded rings, is most of it:
-        about 40 of these 50 ms before the changes). The run is CPU-bound (155 CPU-ms at
-        2 cores is 12.9 scans/s): the map on a second core shortens the map stage (180.6 ->
-        130.4 s of wall clock here) but the source shards and the mesh parts already filled
-        that core, so only less CPU makes it faster.
+        at 8bdc20b the shards took 42.6, the virtual store alone about 11). The run is
+        CPU-bound (155 CPU-ms at 2 cores is 12.9 scans/s): the map on a second core shortens
+        the map stage (180.6 -> 130.4 s of wall clock here) but the source shards and the mesh
+        parts already filled that core, so only less CPU makes it faster.
 
     python benchmarks/bench_pipeline.py memory [--scans 4500]
         The static map of a KITTI-00-scale sequence (4,500 hdl64 scans, ~3.7 km with loops),
