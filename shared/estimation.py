@@ -74,26 +74,26 @@ def road_candidates(points: np.ndarray, below_m: float, max_radius_m: float) -> 
     """The road-plane candidates of a scan, (M, 3) float64, in their order.
 
     They are the finite points at least ``below_m`` below the sensor and within ``max_radius_m``
-    of it horizontally (one compiled pass over the scan).
+    of it horizontally (one compiled pass over the scan, which also writes them out).
     """
     pts = np.asarray(points)
     if pts.dtype not in (np.float32, np.float64):
         pts = pts.astype(np.float64)
-    return pts[_candidate_index(pts, float(below_m), float(max_radius_m))].astype(np.float64)
+    return _candidates(pts, float(below_m), float(max_radius_m))
 
 
 @numba.njit(cache=True, nogil=True)
-def _candidate_index(pts, below_m, max_radius_m):
-    keep = np.empty(pts.shape[0], np.int64)
+def _candidates(pts, below_m, max_radius_m):
+    out = np.empty((pts.shape[0], 3), np.float64)
     k = 0
     for i in range(pts.shape[0]):
         x, y, z = float(pts[i, 0]), float(pts[i, 1]), float(pts[i, 2])
         if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             continue
         if z < -below_m and math.hypot(x, y) < max_radius_m:
-            keep[k] = i
+            out[k, 0], out[k, 1], out[k, 2] = x, y, z
             k += 1
-    return keep[:k]
+    return out[:k].copy()
 
 
 @numba.njit(cache=True, nogil=True)
@@ -126,6 +126,7 @@ def fit_road_plane(
     min_inliers: int = 50,
     seed: int = 0,
     below_weight: float = 1.0,
+    candidates: np.ndarray | None = None,
 ) -> RoadPlane:
     """RANSAC road plane.
 
@@ -154,13 +155,15 @@ def fit_road_plane(
         seed: RNG seed (the result is deterministic for a given seed).
         below_weight: weight of the candidates below a hypothesis in its score (0: inliers
             only).
+        candidates: ``road_candidates(points, below_m, max_radius_m)`` when the caller has
+            them already (None: found here).
 
     Returns:
         The RoadPlane; when no plausible plane exists, ``ok`` is False, the normal +Z and the
         offset NaN.
     """
     rng = np.random.default_rng(seed)
-    cand = road_candidates(points, below_m, max_radius_m)
+    cand = road_candidates(points, below_m, max_radius_m) if candidates is None else candidates
     failed = RoadPlane(np.array([0.0, 0.0, 1.0]), float("nan"), 0.0, 0, ok=False)
     if len(cand) < max(3, min_inliers):
         return failed

@@ -47,6 +47,7 @@ def estimate_road_plane(points: np.ndarray, cfg: PoseConfig, frame: int = 0) -> 
         cfg: the pose parameters.
         frame: the scan's frame index (seeds RANSAC, so results do not depend on the parts).
     """
+    cand = road_candidates(points, cfg.below_m, cfg.max_radius_m)  # RANSAC's and the refit's
     plane = fit_road_plane(
         points,
         max_normal_angle_deg=cfg.max_normal_angle_deg,
@@ -58,13 +59,13 @@ def estimate_road_plane(points: np.ndarray, cfg: PoseConfig, frame: int = 0) -> 
         min_inliers=cfg.min_inliers,
         seed=cfg.seed + int(frame),
         below_weight=cfg.below_weight,
+        candidates=cand,
     )
     if not plane.ok or cfg.refine_threshold_m >= cfg.distance_threshold_m:
         return plane
     # RANSAC's inlier band (10 cm) takes in curb and sidewalk edges, which tilt the least-squares
     # plane by a few tenths of a degree: enough to put a virtual beam 15 cm off at 30 m. Refit
     # on the points within a tighter band around it, twice.
-    cand = road_candidates(points, cfg.below_m, cfg.max_radius_m)
     if len(cand) > REFINE_POINTS:
         # A seeded subsample: the refit needs thousands of points, not a hundred thousand.
         rng = np.random.default_rng(cfg.seed + int(frame))

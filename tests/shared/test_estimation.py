@@ -6,6 +6,7 @@ from adaptlps.shared.estimation import (
     beam_elevations_from_rings,
     count_beams,
     fit_road_plane,
+    road_candidates,
     unfold_scan_rows,
 )
 from adaptlps.shared.geometry import euler_to_rot, transform
@@ -73,3 +74,25 @@ def test_real_nuscenes_ring_elevations(real_root):
     assert np.all(np.diff(el) > 0)
     assert np.abs(el - np.array(preset("hdl32").elevations_deg[::-1])).max() < 0.5
     assert fit_road_plane(raw[:, :3]).height_m == pytest.approx(1.84, abs=0.05)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int32])
+def test_road_candidates_are_the_finite_points_below_and_near(dtype):
+    rng = np.random.default_rng(5)
+    p = (rng.uniform(-60, 60, (5000, 3)) * [1, 1, 0.05]).astype(dtype)
+    if dtype != np.int32:
+        p[:3] = [[np.nan, 0, -1], [0, np.inf, -1], [1, 1, -1]]
+    got = road_candidates(p, 0.3, 40.0)
+    q = p.astype(np.float64)
+    keep = np.isfinite(q).all(axis=1) & (q[:, 2] < -0.3) & (np.hypot(q[:, 0], q[:, 1]) < 40.0)
+    assert got.dtype == np.float64 and len(got) > 100
+    np.testing.assert_array_equal(got, q[keep])
+
+
+def test_a_plane_from_given_candidates_is_the_plane_found_alone():
+    pts = _scene(1.8, 1.0, -2.0, 0.3, seed=4)
+    alone = fit_road_plane(pts, seed=9)
+    given = fit_road_plane(pts, seed=9, candidates=road_candidates(pts, 0.3, 40.0))
+    assert alone.ok and given.ok
+    np.testing.assert_array_equal(alone.normal, given.normal)
+    assert (alone.offset, alone.n_inliers) == (given.offset, given.n_inliers)
