@@ -78,7 +78,10 @@
         at 8bdc20b the shards took 42.6, the virtual store alone about 11). The run is
         CPU-bound (155 CPU-ms at 2 cores is 12.9 scans/s): the map on a second core shortens
         the map stage (180.6 -> 130.4 s of wall clock here) but the source shards and the mesh
-        parts already filled that core, so only less CPU makes it faster.
+        parts already filled that core, so only less CPU makes it faster. At 64845c9 (a scan's
+        road candidates found once), one run more: 399.5 s, 11.26 virtual scans/s, 157.1
+        CPU-ms; the pose stage 11.3 CPU-ms (14.0), while the unchanged map, mesh and intensity
+        stages took 5-11% more than in the run before (the machine's speed drifts).
 
     python benchmarks/bench_pipeline.py memory [--scans 4500]
         The static map of a KITTI-00-scale sequence (4,500 hdl64 scans, ~3.7 km with loops),
