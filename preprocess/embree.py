@@ -42,7 +42,7 @@ from numba import types
 _GEOMETRY_TYPE_TRIANGLE, _GEOMETRY_TYPE_QUAD = 0, 1
 _BUFFER_TYPE_INDEX, _BUFFER_TYPE_VERTEX = 0, 1
 _FORMAT_UINT3, _FORMAT_UINT4, _FORMAT_FLOAT3 = 0x5003, 0x5004, 0x9003
-_BUILD_QUALITY_MEDIUM = 1
+_BUILD_QUALITY_LOW, _BUILD_QUALITY_MEDIUM = 0, 1
 _DEVICE_PROPERTY_VERSION_MAJOR = 1
 _GEOMETRY_TYPE_INSTANCE = 121
 _FORMAT_FLOAT3X4_COLUMN_MAJOR = 0x9234
@@ -216,9 +216,13 @@ class EmbreeScene:
     Embree reads the vertices and faces in place (shared buffers) for as long as the scene
     lives: arrays already in its layout (``vertex_buffer``, 32-bit indices) are used as they are
     and must not change while the scene lives; others are copied first.
+
+    ``fast_build`` builds the BVH at Embree's low quality: for a small scene cast into once (a
+    scan's dynamic meshes, ~5k triangles: 1.9-2.0 -> 0.6 ms a build, the same nearest hits on
+    6.5 M rays), where the build costs more than the casts.
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, fast_build: bool = False):
         faces = np.asarray(faces)
         if faces.ndim != 2 or faces.shape[1] not in (3, 4):
             raise ValueError(f"faces must be (T, 3) triangles or (Q, 4) quads, not {faces.shape}")
@@ -244,8 +248,9 @@ class EmbreeScene:
         kind, what = (
             (_GEOMETRY_TYPE_TRIANGLE, "triangles") if k == 3 else (_GEOMETRY_TYPE_QUAD, "quads")
         )
+        quality = _BUILD_QUALITY_LOW if fast_build else _BUILD_QUALITY_MEDIUM
         scene = lib.rtcNewScene(device)
-        lib.rtcSetSceneBuildQuality(scene, _BUILD_QUALITY_MEDIUM)
+        lib.rtcSetSceneBuildQuality(scene, quality)
         geometry = lib.rtcNewGeometry(device, kind)
         lib.rtcSetSharedGeometryBuffer(
             geometry, _BUFFER_TYPE_VERTEX, 0, _FORMAT_FLOAT3, self._vertices.ctypes.data, 0, 12, n
@@ -260,7 +265,7 @@ class EmbreeScene:
             4 * k,
             self.n_faces,
         )
-        lib.rtcSetGeometryBuildQuality(geometry, _BUILD_QUALITY_MEDIUM)
+        lib.rtcSetGeometryBuildQuality(geometry, quality)
         _attach(scene, geometry, 0)
         self._scene = _commit(self, scene, f"a scene of {self.n_faces} {what}")
 

@@ -124,10 +124,10 @@ class EmbreexScene:
         return t, prim, np.stack([out["u"], out["v"]], axis=1)
 
 
-def _embree_scene(vertices: np.ndarray, triangles: np.ndarray):
+def _embree_scene(vertices: np.ndarray, triangles: np.ndarray, fast_build: bool = False):
     from adaptlps.preprocess.embree import EmbreeScene
 
-    return EmbreeScene(vertices, triangles)
+    return EmbreeScene(vertices, triangles, fast_build)
 
 
 BACKENDS = {"embree": _embree_scene, "open3d": Open3DScene, "embreex": EmbreexScene}
@@ -137,8 +137,16 @@ def _misses(n: int):
     return np.full(n, np.inf, np.float32), np.full(n, -1, np.int64), np.zeros((n, 2), np.float32)
 
 
-def build_scene(vertices: np.ndarray, triangles: np.ndarray, backend: str = "embree"):
-    """A ray-casting scene of a triangle mesh with the chosen backend."""
+def build_scene(
+    vertices: np.ndarray, triangles: np.ndarray, backend: str = "embree", small: bool = False
+):
+    """A ray-casting scene of a triangle mesh with the chosen backend.
+
+    ``small``: a small scene cast into once (a scan's dynamic meshes): the direct Embree backend
+    builds it at low quality, the other backends as always.
+    """
+    if small and backend == "embree":
+        return _embree_scene(vertices, triangles, fast_build=True)
     return BACKENDS[backend](vertices, triangles)
 
 
@@ -426,7 +434,8 @@ def raycast_scan(
         )
         T_vs = np.linalg.inv(T_map_virtual) @ T_map_source
         rays = np.flatnonzero(_rays_near_meshes(meshes, T_vs, sensor).reshape(-1))
-        t, prim, uv = build_scene(verts, meshes.triangles, backend).cast(origins[rays], dirs[rays])
+        scene = build_scene(verts, meshes.triangles, backend, small=True)
+        t, prim, uv = scene.cast(origins[rays], dirs[rays])
         sub = t < best_t[rays]
         hit = rays[sub]
         t, prim, uv = t[sub], prim[sub], uv[sub]

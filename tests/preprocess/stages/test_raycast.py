@@ -220,6 +220,29 @@ def test_quad_surfels_hit_what_their_two_triangles_hit():
         EmbreeScene(vq, quad[:, :2])
 
 
+def test_a_fast_built_scene_hits_what_the_medium_one_hits():
+    # The scan's dynamic meshes are built at Embree's low quality: the BVH differs, the nearest
+    # hits must not. A cloud of small overlapping triangles (occlusion everywhere) and rays
+    # from the origin in every direction.
+    from adaptlps.preprocess.embree import EmbreeScene
+
+    rng = np.random.default_rng(8)
+    centres = rng.normal(size=(4000, 3)) * [6.0, 6.0, 1.5] + [10.0, 0.0, 0.0]
+    v = (centres[:, None, :] + rng.normal(scale=0.3, size=(4000, 3, 3))).reshape(-1, 3)
+    v = v.astype(np.float32)
+    tri = np.arange(len(v), dtype=np.int32).reshape(-1, 3)
+    rays = rng.normal(size=(50_000, 3)).astype(np.float32)
+    rays[: len(rays) // 2, 0] = np.abs(rays[: len(rays) // 2, 0]) + 1.0  # half towards the cloud
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    o = np.zeros_like(rays)
+    t1, p1, uv1 = EmbreeScene(v, tri).cast(o, rays)
+    t0, p0, uv0 = EmbreeScene(v, tri, fast_build=True).cast(o, rays)
+    assert (p1 >= 0).mean() > 0.3
+    np.testing.assert_array_equal(p0, p1)
+    np.testing.assert_array_equal(t0, t1)
+    np.testing.assert_array_equal(uv0, uv1)
+
+
 def test_embree_scenes_of_quad_surfels_label_as_open3d_triangles():
     # The stage casts quads with the direct backend and triangles with Open3D: same labels.
     sensor = preset("hdl32")
