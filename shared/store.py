@@ -59,10 +59,10 @@ COMPRESSION_LEVEL = 1  # zstd
 def compressors_for(dtype) -> list:
     """The codec of an array of ``dtype``: byte-shuffled lz4 for floats, zstd level 1 else.
 
-    Shuffled lz4 writes a shard scan's range image in 0.4x the CPU of zstd level 1 and reads it
-    in 0.25-0.65x, at the same or a better ratio (a 64x1024 source scan 1.31 against 4.50 ms
-    to encode, 1.40x against 1.39x; a 32x1024 virtual one 1.01 against 2.52 ms, 1.59x against
-    1.48x); labels and masks compress 2-5x better with zstd (``benchmarks/bench_store.py``).
+    On a shard scan's range image the codec alone encodes in 0.4-0.5x zstd level 1's CPU and
+    decodes in 0.25-0.35x, at the same or a better ratio; through zarr, whose own cost is about
+    5 ms a scan, a store writes and reads 0-35% faster and is 0.5-7% smaller. Labels and masks
+    compress 2-5x better with zstd. Measured in ``benchmarks/bench_store.py``.
     """
     if np.issubdtype(np.dtype(dtype), np.floating):
         return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")]

@@ -66,9 +66,9 @@ MISS, STATIC, DYNAMIC = 0, 1, 2
 
 
 class Open3DScene:
-    """A triangle scene in Open3D's RaycastingScene (Embree inside)."""
+    """A triangle scene in Open3D's RaycastingScene (Embree inside; no build options)."""
 
-    def __init__(self, vertices: np.ndarray, triangles: np.ndarray):
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray, fast_build: bool = False):
         import open3d as o3d
 
         self._o3d = o3d
@@ -94,9 +94,9 @@ class Open3DScene:
 
 
 class EmbreexScene:
-    """A triangle scene in embreex."""
+    """A triangle scene in embreex (no build options)."""
 
-    def __init__(self, vertices: np.ndarray, triangles: np.ndarray):
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray, fast_build: bool = False):
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
@@ -142,12 +142,10 @@ def build_scene(
 ):
     """A ray-casting scene of a triangle mesh with the chosen backend.
 
-    ``small``: a small scene cast into once (a scan's dynamic meshes): the direct Embree backend
-    builds it at low quality, the other backends as always.
+    ``small``: a small scene cast into once (a scan's dynamic meshes), which a backend may build
+    faster at a lower BVH quality (the direct Embree one does; the wrappers have no such option).
     """
-    if small and backend == "embree":
-        return _embree_scene(vertices, triangles, fast_build=True)
-    return BACKENDS[backend](vertices, triangles)
+    return BACKENDS[backend](vertices, triangles, fast_build=small)
 
 
 # --- surfels -------------------------------------------------------------------------------------
