@@ -12,8 +12,9 @@ SHARDS  ?= shards
 RUNS    ?= runs
 # Dataset names of pipelines.toml that are the synthetic demo worlds (generated on demand).
 DEMO_NAMES := kitti nuscenes pandaset
+MATCHED_NAMES := kitti-as-nuscenes kitti-as-pandaset nuscenes-as-pandaset
 
-.PHONY: setup install demo demo-data virtual-scans shards train info test test-all lint format \
+.PHONY: setup install demo demo-data demo-data-matched virtual-scans shards train info test test-all lint format \
         benchmark benchmark-quick clean-cache clean
 
 setup install: $(SETUP)
@@ -28,11 +29,16 @@ demo: $(SETUP)
 demo-data: $(SETUP)
 	scripts/demo-data.sh
 
+# ... and the benchmark's sensor-matched controls (a source's worlds recorded by a target's sensor).
+demo-data-matched: $(SETUP)
+	scripts/demo-data.sh --sensor-matched
+
 # Virtual scans of SRC rendered as TGT, plus target and source shards (names: pipelines.toml).
 virtual-scans: $(SETUP) $(if $(filter $(DEMO_NAMES),$(SRC) $(TGT)),demo-data)
 	$(BIN)/adaptlps-preprocess virtual-scans --src $(SRC) --tgt $(TGT) --workers $(WORKERS)
 
-shards: $(SETUP) $(if $(filter $(DEMO_NAMES),$(DATASET)),demo-data)
+shards: $(SETUP) $(if $(filter $(DEMO_NAMES),$(DATASET)),demo-data) \
+        $(if $(filter $(MATCHED_NAMES),$(DATASET)),demo-data-matched)
 	$(BIN)/adaptlps-preprocess shards --dataset $(DATASET) --workers $(WORKERS)
 
 # The paper's tables on synthetic pairs -> reports/benchmark.md (~4-5 h on 2 cores; pairs and

@@ -11,6 +11,10 @@ The runs (paper section IV; ``P`` a pair ``S -> T``, ``k`` a seed):
   (with the ``[benchmark.adapt]`` settings on top of ``[benchmark.train]``).
   GCA and UDABP run as published (no IMN, no PDC-Lite); AdaptLPS with every component.
 * ``T/oracle``: trained on T's labelled training scans, the upper bound (first seed).
+* ``P/sensor-matched``: trained as the oracle is, on ``sensor_matched[P]``: S's worlds recorded
+  by T's sensor in T's format (the same scenes as S's), tested on T (first seed). What a model
+  reaches once the sensor gap alone is gone: the bound on a sensor adaptation, and with the
+  oracle it splits a pair's gap into a sensor part and a scene part.
 * ``S/raw-source``: trained on S's own scans at S's resolution (Table I, rows S -> *).
 * the ablation on the main pair (Table IV), every seed: M1 = source-only on stores without pose
   correction, M2 = source-only, M3 = + IMN, M4 = M3 evaluated with PDC-Lite, M5 = + MS-FSOT with
@@ -65,6 +69,7 @@ class BenchmarkConfig:
     steps_per_epoch: int = 40
     ablation: bool = True
     ot_sizes: tuple[int, ...] = (1024, 2048, 4096)
+    sensor_matched: dict = field(default_factory=dict)  # pair name -> [datasets] entry
     runs_dir: Path = Path("runs/benchmark")
     report: Path = Path("reports/benchmark.md")
     train: dict = field(default_factory=dict)
@@ -86,6 +91,7 @@ class _BenchmarkTable:
     steps_per_epoch: int = BenchmarkConfig.steps_per_epoch
     ablation: bool = BenchmarkConfig.ablation
     ot_sizes: tuple[int, ...] = BenchmarkConfig.ot_sizes
+    sensor_matched: dict = field(default_factory=dict)
     runs_dir: Path = BenchmarkConfig.runs_dir
     report: Path = BenchmarkConfig.report
     train: dict = field(default_factory=dict)
@@ -93,7 +99,15 @@ class _BenchmarkTable:
 
 
 # BenchmarkConfig's fields that _BenchmarkTable holds as written.
-_AS_WRITTEN = ("seeds", "source_steps", "adapt_steps", "steps_per_epoch", "ablation", "ot_sizes")
+_AS_WRITTEN = (
+    "seeds",
+    "source_steps",
+    "adapt_steps",
+    "steps_per_epoch",
+    "ablation",
+    "ot_sizes",
+    "sensor_matched",
+)
 
 
 def load_benchmark(config_path: str | Path = "pipelines.toml", quick: bool = False):
@@ -152,7 +166,27 @@ def load_benchmark(config_path: str | Path = "pipelines.toml", quick: bool = Fal
             raise ConfigError(f"{path}: [benchmark] {name} must be at least 1")
     if not cfg.seeds:
         raise ConfigError(f"{path}: [benchmark] seeds is empty")
+    _check_sensor_matched(cfg, data.get("datasets", {}), path)
     return cfg
+
+
+def _check_sensor_matched(cfg: BenchmarkConfig, datasets: dict, path: Path) -> None:
+    # Each entry names a pair of the benchmark and a dataset recorded by that pair's target
+    # sensor (else it would not remove the sensor gap).
+    by_name = {p.name: p for p in cfg.pairs}
+    for pair_name, dataset in cfg.sensor_matched.items():
+        where = f"{path}: [benchmark] sensor_matched.{pair_name}"
+        if pair_name not in by_name:
+            raise ConfigError(f"{where}: not one of the benchmark's pairs {sorted(by_name)}")
+        if not isinstance(dataset, str) or dataset not in datasets:
+            raise ConfigError(f"{where} = {dataset!r} is not a [datasets] entry")
+        target = by_name[pair_name].target
+        want, got = datasets.get(target, {}).get("sensor"), datasets[dataset].get("sensor")
+        if got != want:
+            raise ConfigError(
+                f"{where}: {dataset!r} records with sensor {got!r}, the target {target!r} with "
+                f"{want!r}; a sensor-matched control needs the target's sensor"
+            )
 
 
 @dataclass(frozen=True)
@@ -259,6 +293,19 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
                 tags=("oracle", target),
             )
         )
+    # The sensor-matched controls (first seed), beside the oracles they are compared with.
+    for pair in cfg.pairs:
+        dataset = cfg.sensor_matched.get(pair.name)
+        if dataset:
+            runs.append(
+                Run(
+                    f"{pair.name}/sensor-matched",
+                    "oracle",
+                    settings(pair, first, cfg.source_steps, target_dataset=dataset),
+                    evals=(Eval("target", pair.target),),
+                    tags=("matched", pair.name),
+                )
+            )
     # Table II (and Table I's cross-domain rows of the pairs): per pair and seed.
     for pair in cfg.pairs:
         seeds = cfg.seeds if pair == cfg.main_pair else (first,)

@@ -487,7 +487,34 @@ def _verdict(plan: Plan, lookup) -> list[str]:
         lines.append(
             "Not decided (a gap closed is n/a: runs missing, or no gap): " + ", ".join(open_) + "."
         )
+    lines += _gap_parts_lines(plan, lookup)
     return lines
+
+
+def _gap_parts_lines(plan: Plan, lookup) -> list[str]:
+    # How much of each pair's gap is the sensor's, from its sensor-matched control.
+    out = []
+    for pair, p in tables.gap_parts(plan, lookup).items():
+        if any(math.isnan(p[k]) for k in ("no adaptation", "sensor-matched", "oracle")):
+            continue
+        ours = tables.gap_closed(p["adaptlps"], p["no adaptation"], p["sensor-matched"])
+        ours_text = "n/a" if math.isnan(ours) else f"{100 * ours:.0f}%"
+        share = p["sensor share"]
+        share_text = "n/a" if math.isnan(share) else f"{100 * share:.0f}%"
+        out.append(
+            f"- **{pair}:** the source's scenes recorded by the target's sensor reach PQ "
+            f"{100 * p['sensor-matched']:.1f} on the target (no adaptation "
+            f"{100 * p['no adaptation']:.1f}, oracle {100 * p['oracle']:.1f}): the sensor is "
+            f"{share_text} of the gap, the scenes the rest. AdaptLPS "
+            f"({100 * p['adaptlps']:.1f}) closes {ours_text} of the sensor's part."
+        )
+    if out:
+        head = (
+            "What a sensor adaptation can close (Table II's sensor-matched rows: the model of a "
+            "perfect virtual scan):"
+        )
+        out = ["", head, "", *out]
+    return out
 
 
 def _result_stamps(runs_dir: Path, names) -> dict[str, str] | None:
@@ -688,6 +715,16 @@ def write_report(
         "no adaptation) / (oracle - no adaptation) in PQ. GCA and UDABP run as published (no IMN, "
         "no PDC-Lite); AdaptLPS with all its components, after PDC-Lite as the paper does.",
     ]
+    if cfg.sensor_matched:
+        L[-1] += (
+            f" *{tables.MATCHED_LABEL}* is the source's worlds (the same scenes, the same "
+            "trajectories) recorded by the target's sensor in the target's format "
+            "(`scripts/demo-data.sh --sensor-matched`), trained as the oracle is and tested on "
+            "the target: the model of a perfect virtual scan, so the most a sensor adaptation "
+            "can reach. The oracle's lead over it is the scenes' gap (the worlds' styles and "
+            "layouts), which no model of the sensor removes. Sensor gap closed = (method - no "
+            "adaptation) / (that row - no adaptation)."
+        )
     for pair in cfg.pairs:
         L += ["", f"### {pair.source} -> {pair.target}", "", tables.table2(plan, lookup, pair.name)]
     if cfg.semantic_pair is not None:

@@ -179,6 +179,8 @@ class Runner:
         env = dict(os.environ, BIN=str(self.bin))
         t = time.perf_counter()
         cmd = ["bash", "scripts/demo-data.sh"]
+        if self.plan.config.sensor_matched:
+            cmd.append("--sensor-matched")
         wrote = False  # the script says "wrote" for each dataset it generated
         with subprocess.Popen(
             cmd, cwd=self.root, env=env, stdout=subprocess.PIPE, text=True
@@ -214,6 +216,24 @@ class Runner:
                 cached=not any(report.computed.values()),
                 computed=dict(report.computed),
                 stage_seconds=stage_s,
+            )
+        # The sensor-matched controls: target stores, with their pair's stage parameters.
+        for pair_cfg in self.plan.config.pairs:
+            dataset = self.plan.config.sensor_matched.get(pair_cfg.name)
+            if not dataset:
+                continue
+            self._say(f"preprocessing {dataset} (sensor-matched control of {pair_cfg.name})")
+            t = time.perf_counter()
+            with make_executor(self.workers, None) as ex:
+                stages = cfg.pair(pair_cfg.name).stages
+                report = Pipeline(cfg, ex, progress=False).dataset_shards(
+                    dataset, ("target",), stages
+                )
+            self._timed(
+                f"preprocess/{dataset}",
+                time.perf_counter() - t,
+                cached=not any(report.computed.values()),
+                computed=dict(report.computed),
             )
 
     def train(self, run: Run) -> None:

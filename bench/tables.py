@@ -22,6 +22,7 @@ __all__ = [
     "PANOPTIC",
     "file_lookup",
     "gap_closed",
+    "gap_parts",
     "gap_summary",
     "mean_std",
     "table1",
@@ -124,10 +125,23 @@ def _oracle_runs(plan: Plan, target: str) -> list[str]:
     return [r.name for r in plan.tagged("oracle", target)]
 
 
+def _matched_runs(plan: Plan, pair: str) -> list[str]:
+    return [r.name for r in plan.tagged("matched", pair)]
+
+
+MATCHED_LABEL = "Source scenes, target sensor"
+
+
 def table2(plan: Plan, lookup: Lookup, pair: str) -> str:
-    """Table II for one pair: every method's panoptic metrics, the oracle and the gap closed."""
+    """Table II for one pair: every method's panoptic metrics, the oracle and the gap closed.
+
+    With a sensor-matched control in the plan, its row (the source's scenes recorded by the
+    target's sensor) and the share of the sensor gap closed: (method - no adaptation) /
+    (sensor-matched - no adaptation).
+    """
     target = next(p.target for p in plan.config.pairs if p.name == pair)
     oracle = _oracle_runs(plan, target)
+    matched = _matched_runs(plan, pair)
     so = _seeds(plan, pair, "source-only")
     entries = [
         ("No adaptation", so, "target"),
@@ -136,18 +150,29 @@ def table2(plan: Plan, lookup: Lookup, pair: str) -> str:
         ("UDABP", _seeds(plan, pair, "udabp"), "target"),
         ("AdaptLPS", _seeds(plan, pair, "adaptlps"), "target"),
         ("AdaptLPS without PDC-Lite", _seeds(plan, pair, "adaptlps"), "target-no-calibration"),
+        *([(MATCHED_LABEL, matched, "target")] if matched else []),
         ("Target oracle", oracle, "target"),
     ]
     base, top = _mean_pq(lookup, so), _mean_pq(lookup, oracle)
+    sensor_top = _mean_pq(lookup, matched) if matched else math.nan
     rows = []
     for label, runs, ev in entries:
         cells = [label] + [fmt(_metric_values(lookup, runs, ev, k)) for k in PANOPTIC]
-        closed = gap_closed(_mean_pq(lookup, runs, ev), base, top)
+        pq = _mean_pq(lookup, runs, ev)
         no_gap = label.startswith(("No adaptation", "Target oracle"))
-        cells.append("" if no_gap else ("n/a" if math.isnan(closed) else f"{100 * closed:.0f}%"))
+        cells.append("" if no_gap else _percent(gap_closed(pq, base, top)))
+        if matched:
+            no_gap = no_gap or label == MATCHED_LABEL
+            cells.append("" if no_gap else _percent(gap_closed(pq, base, sensor_top)))
         rows.append(cells)
     header = ["Method", *(HEADER.get(k, k) for k in PANOPTIC), "gap closed"]
+    if matched:
+        header.append("sensor gap closed")
     return _table(header, rows)
+
+
+def _percent(share: float) -> str:
+    return "n/a" if math.isnan(share) else f"{100 * share:.0f}%"
 
 
 def pdc_lite_effect(plan: Plan, lookup: Lookup) -> dict[str, dict[str, tuple[float, float]]]:
@@ -183,6 +208,32 @@ def gap_summary(plan: Plan, lookup: Lookup) -> dict[str, dict[str, float]]:
         out[pair.name] = {
             m: gap_closed(_mean_pq(lookup, _seeds(plan, pair.name, m)), base, top) for m in ADAPTING
         }
+    return out
+
+
+def gap_parts(plan: Plan, lookup: Lookup) -> dict[str, dict[str, float]]:
+    """Pair -> the PQ means that split its gap, for the pairs with a sensor-matched control.
+
+    Keys: "no adaptation", "sensor-matched", "oracle", then every adapting method's; and
+    "sensor share", the part of the gap the sensor-matched control closes ((sensor-matched - no
+    adaptation) / (oracle - no adaptation)): what removing the sensor gap alone reaches, the
+    rest being the scenes' (the source's worlds against the target's).
+    """
+    out = {}
+    for pair in plan.config.pairs:
+        matched = _matched_runs(plan, pair.name)
+        if not matched:
+            continue
+        parts = {
+            "no adaptation": _mean_pq(lookup, _seeds(plan, pair.name, "source-only")),
+            "sensor-matched": _mean_pq(lookup, matched),
+            "oracle": _mean_pq(lookup, _oracle_runs(plan, pair.target)),
+        }
+        parts |= {m: _mean_pq(lookup, _seeds(plan, pair.name, m)) for m in ADAPTING}
+        parts["sensor share"] = gap_closed(
+            parts["sensor-matched"], parts["no adaptation"], parts["oracle"]
+        )
+        out[pair.name] = parts
     return out
 
 

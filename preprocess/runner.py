@@ -465,10 +465,16 @@ class Pipeline:
             for split, jobs in jobs_by_split.items()
         ]
 
-    def dataset_shards(self, name: str, roles: Sequence[str] = ("target", "source")) -> Report:
-        """Target and/or source shard stores of one dataset (pose stage included)."""
+    def dataset_shards(
+        self, name: str, roles: Sequence[str] = ("target", "source"), stages=None
+    ) -> Report:
+        """Target and/or source shard stores of one dataset (pose stage included).
+
+        ``stages``: the stage parameters (a pair's, which may override the file's); default the
+        file's.
+        """
         ds = self.config.dataset(name)
-        stages = self.config.stages
+        stages = self.config.stages if stages is None else stages
         jobs = self.jobs(ds, stages)
         variants = [True] + ([False] if stages.shards.uncorrected else [])
         self.run_poses([j for js in jobs.values() for j in js])

@@ -52,6 +52,15 @@ def test_the_repository_plan_is_complete_and_ordered(full):
         assert run.settings["semantic_only"] and run.settings["label_space"] == "sem13"
     m1 = full.tagged("table4", "M1")[0]
     assert m1.settings["pose_corrected"] is False
+    # The sensor-matched controls: trained as the oracle on the source's scenes as the target's
+    # sensor records them, tested on the pair's target.
+    matched = {r.tags[1]: r for r in full.tagged("matched")}
+    assert set(matched) == {p.name for p in cfg.pairs}
+    k2n = matched["kitti-to-nuscenes"]
+    assert k2n.name == "kitti-to-nuscenes/sensor-matched" and k2n.method == "oracle"
+    assert k2n.settings["target_dataset"] == "kitti-as-nuscenes"
+    assert k2n.settings["steps"] == cfg.source_steps and not k2n.init_from
+    assert [(e.dataset, e.role) for e in k2n.evals] == [("nuscenes", "target")]
     assert [(p.name, u) for p, u in full.preprocessing()][0] == ("kitti-to-nuscenes", True)
 
 
@@ -94,6 +103,16 @@ def test_bad_benchmark_tables(tmp_path):
     bad.write_text("[run]\n")
     with pytest.raises(ConfigError, match="no \\[benchmark\\] table"):
         load_benchmark(bad)
+    # sensor_matched: a benchmark pair, a [datasets] entry, recorded by the target's sensor.
+    for old, new, match in (
+        ("kitti-to-pandaset = ", "kitti-to-mars = ", "sensor_matched.kitti-to-mars: not one of"),
+        ('= "kitti-as-pandaset"', '= "kitti-as-mars"', "'kitti-as-mars' is not a \\[datasets\\]"),
+        ('= "kitti-as-pandaset"', '= "kitti-as-nuscenes"', "records with sensor 'hdl32'.*pandar64"),
+    ):
+        line = next(x for x in base.splitlines() if x.startswith("sensor_matched = { kitti"))
+        bad.write_text(base.replace(line, line.replace(old, new)))
+        with pytest.raises(ConfigError, match=match):
+            load_benchmark(bad)
 
 
 def test_mean_std_format_and_gap_closed():
@@ -123,13 +142,27 @@ def test_table2_and_verdict_from_a_fake_run(full):
     from adaptlps.bench.report import _verdict
 
     pq = {"source-only": 0.10, "gca": 0.20, "udabp": 0.15, "adaptlps": 0.30, "oracle": 0.50}
+    pq["matched"] = 0.40  # the source's scenes recorded by the target's sensor
     lookup = _fake_lookup(full, pq)
     text = tables.table2(full, lookup, "kitti-to-nuscenes")
     rows = {line.split(" | ")[0].strip("| "): line for line in text.splitlines()}
-    assert rows["AdaptLPS"].endswith("50% |") and rows["GCA"].endswith("25% |")
+    # gap closed, then the sensor's gap closed: (0.3 - 0.1) / (0.4 - 0.1)
+    assert rows["AdaptLPS"].endswith("50% | 67% |") and rows["GCA"].endswith("25% | 33% |")
+    assert rows[tables.MATCHED_LABEL].endswith("| 75% |  |")  # 0.3 of the 0.4 gap is the sensor's
     assert "10.0 ± 0.0" in rows["No adaptation"]  # three seeds
+    assert text.splitlines()[0].endswith("gap closed | sensor gap closed |")
     verdict = " ".join(_verdict(full, lookup))
     assert "closes more of the gap" in verdict and "does not" not in verdict
+    assert (
+        "the sensor is 75% of the gap" in verdict and "closes 67% of the sensor's part" in verdict
+    )
+    parts = tables.gap_parts(full, lookup)["kitti-to-pandaset"]
+    assert parts["sensor share"] == pytest.approx(0.75) and parts["gca"] == pytest.approx(0.2)
+    # Without the control (the quick variant's plan), no such row, column or line.
+    quick = make_plan(load_benchmark(REPO / "pipelines.toml", quick=True))
+    plain = tables.table2(quick, _fake_lookup(quick, pq), "kitti-to-nuscenes")
+    assert tables.MATCHED_LABEL not in plain and "sensor gap" not in plain
+    assert "sensor" not in " ".join(_verdict(quick, _fake_lookup(quick, pq)))
     worse = _fake_lookup(full, dict(pq, adaptlps=0.12))
     assert "**It does not** on: kitti-to-nuscenes" in " ".join(_verdict(full, worse))
     none = tables.table2(full, lambda run, ev: None, "kitti-to-pandaset")

@@ -26,9 +26,9 @@ def _tree(tmp_path: Path) -> tuple[Path, dict]:
     return root, env
 
 
-def _run(root: Path, env: dict, **extra) -> list[str]:
+def _run(root: Path, env: dict, *args: str, **extra) -> list[str]:
     out = subprocess.run(
-        ["bash", str(root / "scripts" / "demo-data.sh")],
+        ["bash", str(root / "scripts" / "demo-data.sh"), *args],
         env={**env, **extra},
         capture_output=True,
         text=True,
@@ -46,3 +46,53 @@ def test_a_changed_world_or_scale_is_regenerated_and_an_unchanged_one_reused(tmp
     assert _run(root, env) == []
     assert len(_run(root, env, DEMO_SCALE="2")) == 3  # other arguments
     assert len((tmp_path / "calls").read_text().splitlines()) == 9
+
+
+def test_the_sensor_matched_controls_are_generated_only_when_asked(tmp_path):
+    root, env = _tree(tmp_path)
+    assert len(_run(root, env)) == 3
+    wrote = _run(root, env, "--sensor-matched")
+    assert sorted(line.split("/")[-1] for line in wrote) == [  # the first two in parallel
+        "kitti-as-nuscenes",
+        "kitti-as-pandaset",
+        "nuscenes-as-pandaset",
+    ]
+    calls = {c.split()[0].split("/")[-1]: c for c in (tmp_path / "calls").read_text().splitlines()}
+    # The source's style, seed and frames; the target's sensor and format; the source's frame
+    # interval (kitti's 0.1 s; nuscenes's keyframes 0.5 s).
+    kitti, k2n = calls["kitti"].split(), calls["kitti-as-nuscenes"].split()
+    assert k2n[k2n.index("--seed") + 1] == kitti[kitti.index("--seed") + 1]
+    assert k2n[k2n.index("--style") + 1] == kitti[kitti.index("--style") + 1]
+    assert k2n[k2n.index("--format") + 1] == "nuscenes"
+    assert k2n[k2n.index("--frame-interval") + 1] == "0.1"
+    n2p = calls["nuscenes-as-pandaset"].split()
+    assert n2p[n2p.index("--frame-interval") + 1] == "0.5"
+    assert _run(root, env, "--sensor-matched") == []  # up to date
+    bad = subprocess.run(
+        ["bash", str(root / "scripts" / "demo-data.sh"), "--sensor-matchd"],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2 and "unknown argument --sensor-matchd" in bad.stderr
+
+
+def test_a_sensor_matched_world_is_its_sources(tmp_path):
+    # The same seed and style recorded by another sensor in another format: the same world
+    # along the same trajectory (nuscenes's 0.5 s keyframes recorded as PandaSet).
+    import numpy as np
+    import zarr
+
+    from adaptlps.preprocess.synth.api import generate_dataset
+
+    kw = dict(style="urban", sequences=1, frames=2, seed=2)
+    generate_dataset(tmp_path / "n", sensor="hdl32", format="nuscenes", **kw)
+    generate_dataset(
+        tmp_path / "p", sensor="pandar64", format="pandaset", frame_interval_s=0.5, **kw
+    )
+    n = zarr.open_group(str(tmp_path / "n" / "groundtruth.zarr"), mode="r")
+    p = zarr.open_group(str(tmp_path / "p" / "groundtruth.zarr"), mode="r")
+    np.testing.assert_array_equal(n["T_world_ego"][:], p["T_world_ego"][:])
+    for name in ("range", "semantic", "instance"):  # the third sensor sees the same world
+        np.testing.assert_array_equal(n[f"hdl64/ideal/{name}"][:], p[f"hdl64/ideal/{name}"][:])
+    assert n["hdl64/ideal/mask"][:].mean() > 0.5

@@ -103,6 +103,34 @@ def test_source_only_adaptlps_and_oracle_runs_make_table_2(tmp_path, write_store
     assert 0.0 < parts["far_share_of_target_returns"] < 1.0 and parts["variance_ratio"]["min"] > 0
 
 
+def test_a_sensor_matched_run_trains_on_its_dataset_and_is_tested_on_the_target(
+    tmp_path, write_store
+):
+    from dataclasses import replace
+
+    plan, shards = _tiny_plan(tmp_path, write_store)
+    # The control's dataset: target stores of its own (other scans than the pair's target).
+    matched = ("synth-src", "synth-matched")
+    for split, n, seed in (("train", 4, 7), ("val", 3, 8)):
+        write_store(
+            shards / f"matched-{split}.zarr", "target", split, n, seed=seed, datasets=matched
+        )
+    plan = make_plan(replace(plan.config, sensor_matched={"synth": "synth-matched"}))
+    run = plan.run("synth/sensor-matched")
+    runner = Runner(plan, Path.cwd(), log=lambda _: None, shards=shards)
+    runner.train(run)
+    runner.evaluate(run)
+    out = plan.config.runs_dir / run.name
+    epoch = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
+    assert epoch["target_val"]["scans"] == 3  # selected on its own val scans (the target has 2)
+    ev = json.loads((out / "eval-target.json").read_text())
+    assert ev["dataset"] == "synth-tgt" and ev["role"] == "target"  # tested on the pair's target
+    report = write_report(plan, shards, with_figures=False).read_text()
+    table2 = report.split("## Table II")[1].split("\n## ")[0]
+    row = next(line for line in table2.splitlines() if line.startswith("| Source scenes"))
+    assert "n/a" not in row.rsplit("|", 3)[0] and "sensor gap closed" in table2
+
+
 @pytest.mark.slow
 def test_every_run_evaluation_and_the_report_on_tiny_stores(tmp_path, write_store):
     plan, shards = _tiny_plan(tmp_path, write_store)
