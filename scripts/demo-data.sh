@@ -5,8 +5,9 @@
 #   DEMO_SCALE=4 scripts/demo-data.sh     # four times the frames
 #   scripts/demo-data.sh --sensor-matched # also the benchmark's sensor-matched controls
 # The sensor-matched controls are a source's worlds (same seeds, same trajectories, so the same
-# scenes) recorded by a target's sensor in the target's format: what a perfect virtual scan of
-# the source would be, the benchmark's bound on any sensor adaptation.
+# scenes) recorded by a target's sensor, in the source's format (so with the source's classes):
+# what a perfect virtual scan of the source would be, the benchmark's bound on any sensor
+# adaptation.
 # A dataset is regenerated only when its completion stamp is missing or was written by other
 # generator code (the stamp holds a hash of the world's sources), so an interrupted run resumes
 # and a changed world is not silently reused; a failed generator fails the script.
@@ -28,17 +29,16 @@ for arg in "$@"; do
   esac
 done
 
-gen() {  # name style sensor format sequences frames seed [frame interval, s]
+gen() {  # name style sensor format sequences frames seed
   local name=$1 dir="$OUT/$1" stamp="$OUT/.$1.complete"
-  local interval=${8:+--frame-interval $8}
-  local want="world=$WORLD args=$2,$3,$4,$5,$(( $6 * SCALE )),$7${8:+,$8}"
+  local want="world=$WORLD args=$2,$3,$4,$5,$(( $6 * SCALE )),$7"
   if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
     echo "demo-data: $dir is up to date"
     return 0
   fi
   rm -rf "$dir" "$stamp"
   "$BIN/adaptlps-synth" "$dir" --style "$2" --sensor "$3" --format "$4" \
-    --sequences "$5" --frames $(( $6 * SCALE )) --seed "$7" $interval --quiet
+    --sequences "$5" --frames $(( $6 * SCALE )) --seed "$7" --quiet
   echo "$want" > "$stamp"
   echo "demo-data: wrote $dir"
 }
@@ -54,13 +54,14 @@ gen nuscenes urban hdl32 nuscenes 6 40 2 & n=$!
 wait $k; wait $n
 gen pandaset urban pandar64 pandaset 5 30 3
 if [ "$MATCHED" = 1 ]; then
-  # kitti's worlds as nuScenes and PandaSet record them (kitti's 0.1 s frames), nuscenes's as
-  # PandaSet does (its 0.5 s keyframes). A world's extent follows the longest range of the
-  # recording and ground-truth sensors, all three presets either way, so each world is its
-  # source's to the byte (tests/preprocess/test_demo_data.py).
-  gen kitti-as-nuscenes suburban hdl32 nuscenes 5 50 1 0.1 & k=$!
-  gen kitti-as-pandaset suburban pandar64 pandaset 5 50 1 & p=$!
+  # kitti's worlds as the nuScenes and PandaSet sensors record them, nuscenes's as PandaSet's
+  # does; written as their sources are (the same classes, frame intervals and sequence names).
+  # A world's extent follows the longest range of the recording and ground-truth sensors, all
+  # three presets either way, so each world is its source's to the byte
+  # (tests/synth/test_demo_data_script.py).
+  gen kitti-as-nuscenes suburban hdl32 semantickitti 5 50 1 & k=$!
+  gen kitti-as-pandaset suburban pandar64 semantickitti 5 50 1 & p=$!
   wait $k; wait $p
-  gen nuscenes-as-pandaset urban pandar64 pandaset 6 40 2 0.5
+  gen nuscenes-as-pandaset urban pandar64 nuscenes 6 40 2
 fi
 echo "demo-data: done in $(( $(date +%s) - start )) s"

@@ -57,16 +57,23 @@ def test_the_sensor_matched_controls_are_generated_only_when_asked(tmp_path):
         "kitti-as-pandaset",
         "nuscenes-as-pandaset",
     ]
-    calls = {c.split()[0].split("/")[-1]: c for c in (tmp_path / "calls").read_text().splitlines()}
-    # The source's style, seed and frames; the target's sensor and format; the source's frame
-    # interval (kitti's 0.1 s; nuscenes's keyframes 0.5 s).
-    kitti, k2n = calls["kitti"].split(), calls["kitti-as-nuscenes"].split()
-    assert k2n[k2n.index("--seed") + 1] == kitti[kitti.index("--seed") + 1]
-    assert k2n[k2n.index("--style") + 1] == kitti[kitti.index("--style") + 1]
-    assert k2n[k2n.index("--format") + 1] == "nuscenes"
-    assert k2n[k2n.index("--frame-interval") + 1] == "0.1"
-    n2p = calls["nuscenes-as-pandaset"].split()
-    assert n2p[n2p.index("--frame-interval") + 1] == "0.5"
+    calls = {
+        c.split()[0].split("/")[-1]: c.split()
+        for c in (tmp_path / "calls").read_text().splitlines()
+    }
+
+    def arg(name, key):
+        return calls[name][calls[name].index(key) + 1]
+
+    # The source's style, seed, frames and format (so its classes); the target's sensor.
+    for matched, source, target in (
+        ("kitti-as-nuscenes", "kitti", "nuscenes"),
+        ("kitti-as-pandaset", "kitti", "pandaset"),
+        ("nuscenes-as-pandaset", "nuscenes", "pandaset"),
+    ):
+        for key in ("--style", "--seed", "--frames", "--sequences", "--format"):
+            assert arg(matched, key) == arg(source, key), (matched, key)
+        assert arg(matched, "--sensor") == arg(target, "--sensor") != arg(source, "--sensor")
     assert _run(root, env, "--sensor-matched") == []  # up to date
     bad = subprocess.run(
         ["bash", str(root / "scripts" / "demo-data.sh"), "--sensor-matchd"],
@@ -78,18 +85,16 @@ def test_the_sensor_matched_controls_are_generated_only_when_asked(tmp_path):
 
 
 def test_a_sensor_matched_world_is_its_sources(tmp_path):
-    # The same seed and style recorded by another sensor in another format: the same world
-    # along the same trajectory (nuscenes's 0.5 s keyframes recorded as PandaSet).
+    # The same seed, style and format recorded by another sensor: the same world along the same
+    # trajectory (nuscenes's recorded by the PandaSet sensor).
     import numpy as np
     import zarr
 
     from adaptlps.preprocess.synth.api import generate_dataset
 
-    kw = dict(style="urban", sequences=1, frames=2, seed=2)
-    generate_dataset(tmp_path / "n", sensor="hdl32", format="nuscenes", **kw)
-    generate_dataset(
-        tmp_path / "p", sensor="pandar64", format="pandaset", frame_interval_s=0.5, **kw
-    )
+    kw = dict(style="urban", format="nuscenes", sequences=1, frames=2, seed=2)
+    generate_dataset(tmp_path / "n", sensor="hdl32", **kw)
+    generate_dataset(tmp_path / "p", sensor="pandar64", **kw)
     n = zarr.open_group(str(tmp_path / "n" / "groundtruth.zarr"), mode="r")
     p = zarr.open_group(str(tmp_path / "p" / "groundtruth.zarr"), mode="r")
     np.testing.assert_array_equal(n["T_world_ego"][:], p["T_world_ego"][:])
