@@ -293,7 +293,16 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
                 tags=("oracle", target),
             )
         )
-    # The sensor-matched controls (first seed), beside the oracles they are compared with.
+
+    def on_matched(pair: Pair, seed: int) -> tuple[Eval, ...]:
+        # The first seed's no adaptation and AdaptLPS (as trained) are also tested on the
+        # sensor-matched control's validation scans: the source's own scenes as the target's
+        # sensor records them, where no scene gap is left.
+        dataset = cfg.sensor_matched.get(pair.name)
+        return (Eval("matched", dataset),) if dataset and seed == first else ()
+
+    # The sensor-matched controls (first seed), beside the oracles they are compared with;
+    # tested on the target and on their own validation scans (which selected their epoch).
     for pair in cfg.pairs:
         dataset = cfg.sensor_matched.get(pair.name)
         if dataset:
@@ -302,7 +311,7 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
                     f"{pair.name}/sensor-matched",
                     "oracle",
                     settings(pair, first, cfg.source_steps, target_dataset=dataset),
-                    evals=(Eval("target", pair.target),),
+                    evals=(Eval("target", pair.target), Eval("matched", dataset)),
                     tags=("matched", pair.name),
                 )
             )
@@ -320,6 +329,7 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
                         Eval("target", pair.target),
                         Eval("target-pdc-lite", pair.target, calibration="pdc-lite"),
                         *control(seed),
+                        *on_matched(pair, seed),
                     ),
                     tags=("table2", pair.name, "source-only", seed),
                 )
@@ -334,7 +344,11 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
                         evals=(
                             Eval("target", pair.target, calibration="auto"),
                             *(
-                                (Eval("target-no-calibration", pair.target), *control(seed))
+                                (
+                                    Eval("target-no-calibration", pair.target),
+                                    *control(seed),
+                                    *on_matched(pair, seed),
+                                )
                                 if method == "adaptlps"
                                 else ()
                             ),

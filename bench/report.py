@@ -727,6 +727,23 @@ def write_report(
         )
     for pair in cfg.pairs:
         L += ["", f"### {pair.source} -> {pair.target}", "", tables.table2(plan, lookup, pair.name)]
+    apart = tables.gap_apart(plan, lookup)
+    if apart:
+        L += [
+            "",
+            "### The gap taken apart",
+            "",
+            "First seed, PQ in %. *Source scenes*: the sensor-matched control's validation "
+            "scans, the source's own validation worlds as the target's sensor records them, so "
+            "no scene gap is left: what is lost there is the sensor's alone, and *AdaptLPS "
+            "closes* is its share of (sensor-matched - no adaptation) there. AdaptLPS as trained "
+            "(no PDC-Lite) in both; the sensor-matched control is read on the scans that "
+            "selected its epoch (slightly optimistic). *Target*: the same models on the "
+            "target's validation scans; the sensor's share = (sensor-matched - no adaptation) / "
+            "(oracle - no adaptation), the rest being the scenes'.",
+            "",
+            apart,
+        ]
     if cfg.semantic_pair is not None:
         L += [
             "",

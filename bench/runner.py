@@ -40,8 +40,9 @@ __all__ = ["Runner", "kept_checkpoints"]
 def kept_checkpoints(plan: Plan) -> list[str]:
     """The runs whose ``best.pt`` a later step reads.
 
-    They are the fine-tuning runs' starting models and the main pair's first-seed source-only and
-    AdaptLPS models (the extra measurements).
+    They are the fine-tuning runs' starting models, the main pair's first-seed source-only and
+    AdaptLPS models (the extra measurements) and every first-seed AdaptLPS model of a pair with a
+    sensor-matched control (tested on its scans too).
 
     The report's qualitative figures read checkpoints too, but once drawn a figure is reused
     while its runs' results are unchanged (``report._figures``), so theirs need not travel.
@@ -49,6 +50,8 @@ def kept_checkpoints(plan: Plan) -> list[str]:
     main, seed = plan.config.main_pair.name, plan.config.seeds[0]
     names = {r.init_from for r in plan.runs if r.init_from}
     names |= {f"{main}/source-only/s{seed}", f"{main}/adaptlps/s{seed}"}
+    # An evaluation added later (on a sensor-matched control's scans) reads these too.
+    names |= {f"{pair}/adaptlps/s{seed}" for pair in plan.config.sensor_matched}
     return sorted(n for n in names if any(r.name == n for r in plan.runs))
 
 

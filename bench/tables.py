@@ -21,6 +21,7 @@ from adaptlps.shared.labels import SEM13
 __all__ = [
     "PANOPTIC",
     "file_lookup",
+    "gap_apart",
     "gap_closed",
     "gap_parts",
     "gap_summary",
@@ -235,6 +236,62 @@ def gap_parts(plan: Plan, lookup: Lookup) -> dict[str, dict[str, float]]:
         )
         out[pair.name] = parts
     return out
+
+
+def gap_apart(plan: Plan, lookup: Lookup) -> str:
+    """The gap taken apart, per pair with a sensor-matched control (first seed; PQ, %).
+
+    On the source's own scenes as the target's sensor records them (the control's validation
+    scans: no scene gap left), no adaptation and AdaptLPS (as trained, no PDC-Lite) against the
+    control itself, and the share of that, the sensor's gap alone, that AdaptLPS closes; then
+    the same models on the target, with the oracle and the share of the whole gap that the
+    sensor is. Empty when no pair has a control.
+    """
+    first = plan.config.seeds[0]
+    rows = []
+    for pair in plan.config.pairs:
+        matched = _matched_runs(plan, pair.name)
+        if not matched:
+            continue
+        so = [f"{pair.name}/source-only/s{first}"]
+        ours = [f"{pair.name}/adaptlps/s{first}"]
+        oracle = _oracle_runs(plan, pair.target)
+        on = {k: _mean_pq(lookup, r, "matched") for k, r in (("so", so), ("ours", ours))}
+        on["matched"] = _mean_pq(lookup, matched, "matched")
+        at = {
+            "so": _mean_pq(lookup, so),
+            "ours": _mean_pq(lookup, ours, "target-no-calibration"),
+            "matched": _mean_pq(lookup, matched),
+            "oracle": _mean_pq(lookup, oracle),
+        }
+        rows.append(
+            [
+                pair.name,
+                *(_pq(on[k]) for k in ("so", "ours", "matched")),
+                _percent(gap_closed(on["ours"], on["so"], on["matched"])),
+                *(_pq(at[k]) for k in ("so", "ours", "matched", "oracle")),
+                _percent(gap_closed(at["matched"], at["so"], at["oracle"])),
+            ]
+        )
+    if not rows:
+        return ""
+    header = [
+        "pair",
+        "source scenes: no adaptation",
+        "AdaptLPS",
+        "sensor-matched",
+        "AdaptLPS closes",
+        "target: no adaptation",
+        "AdaptLPS",
+        "sensor-matched",
+        "oracle",
+        "the sensor's share of the gap",
+    ]
+    return _table(header, rows)
+
+
+def _pq(v: float) -> str:
+    return "n/a" if math.isnan(v) else f"{100 * v:.1f}"
 
 
 def table3(plan: Plan, lookup: Lookup) -> str:

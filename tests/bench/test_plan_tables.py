@@ -60,7 +60,15 @@ def test_the_repository_plan_is_complete_and_ordered(full):
     assert k2n.name == "kitti-to-nuscenes/sensor-matched" and k2n.method == "oracle"
     assert k2n.settings["target_dataset"] == "kitti-as-nuscenes"
     assert k2n.settings["steps"] == cfg.source_steps and not k2n.init_from
-    assert [(e.dataset, e.role) for e in k2n.evals] == [("nuscenes", "target")]
+    assert [(e.dataset, e.role) for e in k2n.evals] == [
+        ("nuscenes", "target"),
+        ("kitti-as-nuscenes", "target"),  # its own validation scans
+    ]
+    # The first seed's no adaptation and AdaptLPS are tested on the control's scans too.
+    for method, seed, want in (("source-only", 0, 1), ("adaptlps", 0, 1), ("source-only", 1, 0)):
+        run = full.run(f"kitti-to-nuscenes/{method}/s{seed}")
+        assert [e.dataset for e in run.evals].count("kitti-as-nuscenes") == want, run.name
+    assert all(e.name != "matched" for e in full.run("kitti-to-nuscenes/gca/s0").evals)
     assert [(p.name, u) for p, u in full.preprocessing()][0] == ("kitti-to-nuscenes", True)
 
 
@@ -353,3 +361,29 @@ def test_slow_epochs_are_found_and_their_excess_counted(full, tmp_path):
     assert f"add about 4.3 min of it, in `{busy}`" in _load_note(full, tmp_path)
     write("kitti-to-nuscenes/gca/s0", [(200, 900.0)])  # one epoch: not judged
     assert list(slowed_runs(full, tmp_path)) == [busy]
+
+
+def test_the_gap_taken_apart(full):
+    first = {
+        ("kitti-to-nuscenes/source-only/s0", "matched"): 0.05,
+        ("kitti-to-nuscenes/adaptlps/s0", "matched"): 0.35,
+        ("kitti-to-nuscenes/sensor-matched", "matched"): 0.45,
+        ("kitti-to-nuscenes/source-only/s0", "target"): 0.07,
+        ("kitti-to-nuscenes/adaptlps/s0", "target-no-calibration"): 0.20,
+        ("kitti-to-nuscenes/sensor-matched", "target"): 0.33,
+        ("nuscenes/oracle", "target"): 0.52,
+    }
+
+    def lookup(run, ev):
+        v = first.get((run, ev))
+        return None if v is None else {"PQ": v}
+
+    text = tables.gap_apart(full, lookup)
+    row = next(line for line in text.splitlines() if line.startswith("| kitti-to-nuscenes"))
+    # on the source's scenes (0.35 - 0.05) / (0.45 - 0.05); the sensor's share of the target's
+    # gap (0.33 - 0.07) / (0.52 - 0.07)
+    assert row == "| kitti-to-nuscenes | 5.0 | 35.0 | 45.0 | 75% | 7.0 | 20.0 | 33.0 | 52.0 | 58% |"
+    other = next(line for line in text.splitlines() if line.startswith("| kitti-to-pandaset"))
+    assert other.count("n/a") == 9
+    quick = make_plan(load_benchmark(REPO / "pipelines.toml", quick=True))
+    assert tables.gap_apart(quick, lookup) == ""

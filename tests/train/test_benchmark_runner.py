@@ -118,8 +118,10 @@ def test_a_sensor_matched_run_trains_on_its_dataset_and_is_tested_on_the_target(
     plan = make_plan(replace(plan.config, sensor_matched={"synth": "synth-matched"}))
     run = plan.run("synth/sensor-matched")
     runner = Runner(plan, Path.cwd(), log=lambda _: None, shards=shards)
-    runner.train(run)
-    runner.evaluate(run)
+    for name in ("synth/source-only/s0", "synth/adaptlps/s0", "synth/sensor-matched"):
+        runner.train(plan.run(name))
+        runner.evaluate(plan.run(name))
+    assert kept_checkpoints(plan) == ["synth/adaptlps/s0", "synth/source-only/s0"]
     out = plan.config.runs_dir / run.name
     epoch = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
     assert epoch["target_val"]["scans"] == 3  # selected on its own val scans (the target has 2)
@@ -129,6 +131,15 @@ def test_a_sensor_matched_run_trains_on_its_dataset_and_is_tested_on_the_target(
     table2 = report.split("## Table II")[1].split("\n## ")[0]
     row = next(line for line in table2.splitlines() if line.startswith("| Source scenes"))
     assert "n/a" not in row.rsplit("|", 3)[0] and "sensor gap closed" in table2
+    apart = report.split("### The gap taken apart")[1].split("\n## ")[0]
+    row = next(line for line in apart.splitlines() if line.startswith("| synth |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    # every PQ from the runs' own evaluations (the oracle is not trained here; the tiny models'
+    # PQ is 0, so the shares are n/a)
+    assert "n/a" not in cells[1:4] + cells[5:8] and cells[8] == "n/a"
+    for name in ("synth/source-only/s0", "synth/adaptlps/s0", "synth/sensor-matched"):
+        ev = json.loads((plan.config.runs_dir / name / "eval-matched.json").read_text())
+        assert ev["dataset"] == "synth-matched", name
 
 
 @pytest.mark.slow
