@@ -491,6 +491,27 @@ def _verdict(plan: Plan, lookup) -> list[str]:
     return lines
 
 
+def _unlabelled_classes(plan: Plan) -> dict[str, list[str]]:
+    # Pair -> the classes of its label space its source dataset's format has no label for.
+    from adaptlps.preprocess.fidelity import expressible_classes
+    from adaptlps.shared.config import read_toml
+    from adaptlps.shared.labels import label_space
+
+    datasets = read_toml(plan.config.config_path).get("datasets", {})
+    out = {}
+    for pair in plan.config.pairs:
+        entry = datasets.get(pair.source, {})
+        if "format" not in entry or pair.name not in plan.config.sensor_matched:
+            continue
+        space = entry.get("label_space", "challenge16")
+        can = expressible_classes(entry["format"], space)
+        names = label_space(space).names
+        absent = [names[i] for i in range(1, len(can)) if not can[i]]
+        if absent:
+            out[pair.name] = absent
+    return out
+
+
 def _gap_parts_lines(plan: Plan, lookup) -> list[str]:
     # How much of each pair's gap is the sensor's, from its sensor-matched control.
     out = []
@@ -505,7 +526,8 @@ def _gap_parts_lines(plan: Plan, lookup) -> list[str]:
             f"- **{pair}:** the source's scenes recorded by the target's sensor reach PQ "
             f"{100 * p['sensor-matched']:.1f} on the target (no adaptation "
             f"{100 * p['no adaptation']:.1f}, oracle {100 * p['oracle']:.1f}): the sensor is "
-            f"{share_text} of the gap, the scenes the rest. AdaptLPS "
+            f"{share_text} of the gap, the scenes (and the classes the source does not label) "
+            "the rest. AdaptLPS "
             f"({100 * p['adaptlps']:.1f}) closes {ours_text} of the sensor's part."
         )
     if out:
@@ -744,6 +766,15 @@ def write_report(
             "",
             apart,
         ]
+        missing = _unlabelled_classes(plan)
+        if missing:
+            L += [
+                "",
+                "The scenes' part includes the classes a source's labels do not have: no model "
+                "trained on the source (the control included) can find them on the target. "
+                + "; ".join(f"{pair}: {', '.join(names)}" for pair, names in missing.items())
+                + ".",
+            ]
     if cfg.semantic_pair is not None:
         L += [
             "",

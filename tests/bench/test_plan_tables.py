@@ -160,7 +160,7 @@ def test_table2_and_verdict_from_a_fake_run(full):
     assert "10.0 ± 0.0" in rows["No adaptation"]  # three seeds
     assert text.splitlines()[0].endswith("gap closed | sensor gap closed |")
     verdict = " ".join(_verdict(full, lookup))
-    assert "closes more of the gap" in verdict and "does not" not in verdict
+    assert "closes more of the gap" in verdict and "**It does not**" not in verdict
     assert (
         "the sensor is 75% of the gap" in verdict and "closes 67% of the sensor's part" in verdict
     )
@@ -387,3 +387,12 @@ def test_the_gap_taken_apart(full):
     assert other.count("n/a") == 9
     quick = make_plan(load_benchmark(REPO / "pipelines.toml", quick=True))
     assert tables.gap_apart(quick, lookup) == ""
+
+
+def test_the_classes_a_source_cannot_label_are_named(full):
+    from adaptlps.bench.report import _unlabelled_classes
+
+    missing = _unlabelled_classes(full)
+    want = ["barrier", "construction_vehicle", "traffic_cone", "trailer"]
+    assert missing["kitti-to-nuscenes"] == want == missing["kitti-to-pandaset"]
+    assert "nuscenes-to-pandaset" not in missing  # nuScenes labels every class
