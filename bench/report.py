@@ -740,11 +740,12 @@ def write_report(
     if cfg.sensor_matched:
         L[-1] += (
             f" *{tables.MATCHED_LABEL}* is the source's worlds (the same scenes, the same "
-            "trajectories) recorded by the target's sensor in the target's format "
-            "(`scripts/demo-data.sh --sensor-matched`), trained as the oracle is and tested on "
-            "the target: the model of a perfect virtual scan, so the most a sensor adaptation "
-            "can reach. The oracle's lead over it is the scenes' gap (the worlds' styles and "
-            "layouts), which no model of the sensor removes. Sensor gap closed = (method - no "
+            "trajectories) recorded by the target's sensor, written as the source is (so with "
+            "the source's classes; `scripts/demo-data.sh --sensor-matched`), trained as the "
+            "oracle is (first seed) and tested on the target: the model of a perfect virtual "
+            "scan, so the most a sensor adaptation can reach. The oracle's lead over it is the "
+            "scenes' gap (the worlds' styles and layouts, and the classes the source does not "
+            "label), which no model of the sensor removes. Sensor gap closed = (method - no "
             "adaptation) / (that row - no adaptation)."
         )
     for pair in cfg.pairs:
