@@ -273,7 +273,9 @@ class Runner:
             t = self.timings.get(f"train/{r.name}")
             if t and t.get("steps"):
                 rates[bool(r.init_from)].append(t["seconds"] / t["steps"])
-            elif not (self.runs_dir / r.name / "result.json").exists():
+            # A run timed before is left too when its result is gone (trained again for an
+            # evaluation whose checkpoint did not travel).
+            if not (self.runs_dir / r.name / "result.json").exists():
                 left.append(r)
         if not all(rates.values()):
             return f"; {len(left)} runs left"

@@ -263,6 +263,10 @@ def test_the_runner_says_what_is_left(tmp_path, write_store):
     rate = {False: 1800.0 / 2, True: 300.0 / 1}  # seconds per step, from scratch / fine-tuning
     hours = sum(rate[bool(r.init_from)] * r.settings["steps"] for r in left) / 3600
     assert runner._eta() == f"; {len(left)} runs left, about {hours:.1f} h of training"
+    # A timed run whose result is gone (trained again) is left too, at its measured rate.
+    (plan.config.runs_dir / done[1].name / "result.json").unlink()
+    hours += rate[True] * done[1].settings["steps"] / 3600
+    assert runner._eta() == f"; {len(left) + 1} runs left, about {hours:.1f} h of training"
 
 
 def test_the_results_folder_keeps_only_the_checkpoints_a_later_step_reads(tmp_path, write_store):
