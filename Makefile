@@ -29,7 +29,7 @@ demo: $(SETUP)
 demo-data: $(SETUP)
 	scripts/demo-data.sh
 
-# ... and the benchmark's sensor-matched controls (a source's worlds recorded by a target's sensor).
+# ... and the three sensor-matched controls (a source's worlds recorded by a target's sensor).
 demo-data-matched: $(SETUP)
 	scripts/demo-data.sh --sensor-matched
 

@@ -532,8 +532,8 @@ def _gap_parts_lines(plan: Plan, lookup) -> list[str]:
         )
     if out:
         head = (
-            "What a sensor adaptation can close (Table II's sensor-matched rows: the model of a "
-            "perfect virtual scan):"
+            "What a sensor adaptation can close (Table II's sensor-matched controls: the model "
+            "of a perfect virtual scan):"
         )
         out = ["", head, "", *out]
     return out
@@ -742,7 +742,8 @@ def write_report(
             f" *{tables.MATCHED_LABEL}* is the source's worlds (the same scenes, the same "
             "trajectories) recorded by the target's sensor, written as the source is (so with "
             "the source's classes; `scripts/demo-data.sh --sensor-matched`), trained as the "
-            "oracle is (first seed) and tested on the target: the model of a perfect virtual "
+            "oracle is (first seed) and tested on the target, on the pairs that "
+            "`[benchmark] sensor_matched` names: the model of a perfect virtual "
             "scan, so the most a sensor adaptation can reach. The oracle's lead over it is the "
             "scenes' gap (the worlds' styles and layouts, and the classes the source does not "
             "label), which no model of the sensor removes. Sensor gap closed = (method - no "

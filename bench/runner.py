@@ -182,8 +182,9 @@ class Runner:
         env = dict(os.environ, BIN=str(self.bin))
         t = time.perf_counter()
         cmd = ["bash", "scripts/demo-data.sh"]
-        if self.plan.config.sensor_matched:
-            cmd.append("--sensor-matched")
+        controls = sorted(self.plan.config.sensor_matched.values())
+        if controls:  # the plan's sensor-matched controls, no others
+            cmd.append("--sensor-matched=" + ",".join(controls))
         wrote = False  # the script says "wrote" for each dataset it generated
         with subprocess.Popen(
             cmd, cwd=self.root, env=env, stdout=subprocess.PIPE, text=True

@@ -3,7 +3,8 @@
 # (hdl64), an urban target in nuScenes format (hdl32) and a third in PandaSet format (pandar64),
 # each with its ground-truth store. Scale: DEMO_SEQUENCES / DEMO_FRAMES (per dataset), e.g.
 #   DEMO_SCALE=4 scripts/demo-data.sh     # four times the frames
-#   scripts/demo-data.sh --sensor-matched # also the benchmark's sensor-matched controls
+#   scripts/demo-data.sh --sensor-matched # also the three sensor-matched controls
+#   scripts/demo-data.sh --sensor-matched=kitti-as-nuscenes  # ... or those named (comma-separated)
 # The sensor-matched controls are a source's worlds (same seeds, same trajectories, so the same
 # scenes) recorded by a target's sensor, in the source's format (so with the source's classes):
 # what a perfect virtual scan of the source would be, the benchmark's bound on any sensor
@@ -21,13 +22,23 @@ mkdir -p "$OUT"
 # The generator's code: the synthetic world, its writers, and the sensor and label definitions.
 WORLD=$(cat preprocess/synth/*.py shared/sensors.py shared/labels.py | sha256sum | cut -c1-16)
 
-MATCHED=0
+CONTROLS="kitti-as-nuscenes kitti-as-pandaset nuscenes-as-pandaset"
+MATCHED=""
 for arg in "$@"; do
   case $arg in
-    --sensor-matched) MATCHED=1 ;;
-    *) echo "demo-data: unknown argument $arg (known: --sensor-matched)" >&2; exit 2 ;;
+    --sensor-matched) MATCHED=$CONTROLS ;;
+    --sensor-matched=*)
+      MATCHED=${arg#--sensor-matched=}; MATCHED=${MATCHED//,/ }
+      for name in $MATCHED; do
+        case " $CONTROLS " in
+          *" $name "*) ;;
+          *) echo "demo-data: unknown sensor-matched control $name (known: $CONTROLS)" >&2; exit 2 ;;
+        esac
+      done ;;
+    *) echo "demo-data: unknown argument $arg (known: --sensor-matched[=NAME,...])" >&2; exit 2 ;;
   esac
 done
+wanted() { case " $MATCHED " in *" $1 "*) return 0 ;; *) return 1 ;; esac; }
 
 gen() {  # name style sensor format sequences frames seed
   local name=$1 dir="$OUT/$1" stamp="$OUT/.$1.complete"
@@ -53,15 +64,20 @@ gen kitti suburban hdl64 semantickitti 5 50 1 & k=$!
 gen nuscenes urban hdl32 nuscenes 6 40 2 & n=$!
 wait $k; wait $n
 gen pandaset urban pandar64 pandaset 5 30 3
-if [ "$MATCHED" = 1 ]; then
-  # kitti's worlds as the nuScenes and PandaSet sensors record them, nuscenes's as PandaSet's
-  # does; written as their sources are (the same classes, frame intervals and sequence names).
-  # A world's extent follows the longest range of the recording and ground-truth sensors, all
-  # three presets either way, so each world is its source's to the byte
-  # (tests/synth/test_demo_data_script.py).
-  gen kitti-as-nuscenes suburban hdl32 semantickitti 5 50 1 & k=$!
-  gen kitti-as-pandaset suburban pandar64 semantickitti 5 50 1 & p=$!
-  wait $k; wait $p
-  gen nuscenes-as-pandaset urban pandar64 nuscenes 6 40 2
-fi
+# kitti's worlds as the nuScenes and PandaSet sensors record them, nuscenes's as PandaSet's
+# does; written as their sources are (the same classes, frame intervals and sequence names). A
+# world's extent follows the longest range of the recording and ground-truth sensors, all three
+# presets either way, so each world is its source's to the byte
+# (tests/synth/test_demo_data_script.py). At most two at a time.
+pids=()
+for control in "kitti-as-nuscenes suburban hdl32 semantickitti 5 50 1" \
+               "kitti-as-pandaset suburban pandar64 semantickitti 5 50 1" \
+               "nuscenes-as-pandaset urban pandar64 nuscenes 6 40 2"; do
+  # shellcheck disable=SC2086
+  set -- $control
+  wanted "$1" || continue
+  if [ ${#pids[@]} = 2 ]; then wait "${pids[0]}"; pids=("${pids[1]}"); fi
+  gen "$@" & pids+=($!)
+done
+for pid in "${pids[@]}"; do wait "$pid"; done
 echo "demo-data: done in $(( $(date +%s) - start )) s"

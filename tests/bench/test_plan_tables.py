@@ -18,6 +18,18 @@ def full():
     return make_plan(load_benchmark(REPO / "pipelines.toml"))
 
 
+@pytest.fixture(scope="module")
+def controls(tmp_path_factory):
+    # The full plan with a sensor-matched control on every pair (pipelines.toml has the main
+    # pair's only, for time).
+    base = (REPO / "pipelines.toml").read_text()
+    line = next(x for x in base.splitlines() if x.startswith("sensor_matched = { kitti"))
+    every = 'kitti-to-pandaset = "kitti-as-pandaset", nuscenes-to-pandaset = "nuscenes-as-pandaset"'
+    path = tmp_path_factory.mktemp("controls") / "pipelines.toml"
+    path.write_text(base.replace(line, line.replace(" }", f", {every} }}")))
+    return make_plan(load_benchmark(path))
+
+
 def test_the_repository_plan_is_complete_and_ordered(full):
     names = [r.name for r in full.runs]
     assert len(names) == len(set(names))
@@ -55,7 +67,7 @@ def test_the_repository_plan_is_complete_and_ordered(full):
     # The sensor-matched controls: trained as the oracle on the source's scenes as the target's
     # sensor records them, tested on the pair's target.
     matched = {r.tags[1]: r for r in full.tagged("matched")}
-    assert set(matched) == {p.name for p in cfg.pairs}
+    assert set(matched) == set(cfg.sensor_matched) == {"kitti-to-nuscenes"}  # the main pair's
     k2n = matched["kitti-to-nuscenes"]
     assert k2n.name == "kitti-to-nuscenes/sensor-matched" and k2n.method == "oracle"
     assert k2n.settings["target_dataset"] == "kitti-as-nuscenes"
@@ -112,13 +124,13 @@ def test_bad_benchmark_tables(tmp_path):
     with pytest.raises(ConfigError, match="no \\[benchmark\\] table"):
         load_benchmark(bad)
     # sensor_matched: a benchmark pair, a [datasets] entry, recorded by the target's sensor.
-    for old, new, match in (
-        ("kitti-to-pandaset = ", "kitti-to-mars = ", "sensor_matched.kitti-to-mars: not one of"),
-        ('= "kitti-as-pandaset"', '= "kitti-as-mars"', "'kitti-as-mars' is not a \\[datasets\\]"),
-        ('= "kitti-as-pandaset"', '= "kitti-as-nuscenes"', "records with sensor 'hdl32'.*pandar64"),
+    line = next(x for x in base.splitlines() if x.startswith("sensor_matched = { kitti"))
+    for entry, match in (
+        ('kitti-to-mars = "kitti-as-pandaset"', "sensor_matched.kitti-to-mars: not one of"),
+        ('kitti-to-pandaset = "kitti-as-mars"', "'kitti-as-mars' is not a \\[datasets\\]"),
+        ('kitti-to-pandaset = "kitti-as-nuscenes"', "records with sensor 'hdl32'.*pandar64"),
     ):
-        line = next(x for x in base.splitlines() if x.startswith("sensor_matched = { kitti"))
-        bad.write_text(base.replace(line, line.replace(old, new)))
+        bad.write_text(base.replace(line, f"sensor_matched = {{ {entry} }}"))
         with pytest.raises(ConfigError, match=match):
             load_benchmark(bad)
 
@@ -146,34 +158,34 @@ def _fake_lookup(plan, pq):
     return lookup
 
 
-def test_table2_and_verdict_from_a_fake_run(full):
+def test_table2_and_verdict_from_a_fake_run(controls):
     from adaptlps.bench.report import _verdict
 
     pq = {"source-only": 0.10, "gca": 0.20, "udabp": 0.15, "adaptlps": 0.30, "oracle": 0.50}
     pq["matched"] = 0.40  # the source's scenes recorded by the target's sensor
-    lookup = _fake_lookup(full, pq)
-    text = tables.table2(full, lookup, "kitti-to-nuscenes")
+    lookup = _fake_lookup(controls, pq)
+    text = tables.table2(controls, lookup, "kitti-to-nuscenes")
     rows = {line.split(" | ")[0].strip("| "): line for line in text.splitlines()}
     # gap closed, then the sensor's gap closed: (0.3 - 0.1) / (0.4 - 0.1)
     assert rows["AdaptLPS"].endswith("50% | 67% |") and rows["GCA"].endswith("25% | 33% |")
     assert rows[tables.MATCHED_LABEL].endswith("| 75% |  |")  # 0.3 of the 0.4 gap is the sensor's
     assert "10.0 ± 0.0" in rows["No adaptation"]  # three seeds
     assert text.splitlines()[0].endswith("gap closed | sensor gap closed |")
-    verdict = " ".join(_verdict(full, lookup))
+    verdict = " ".join(_verdict(controls, lookup))
     assert "closes more of the gap" in verdict and "**It does not**" not in verdict
     assert (
         "the sensor is 75% of the gap" in verdict and "closes 67% of the sensor's part" in verdict
     )
-    parts = tables.gap_parts(full, lookup)["kitti-to-pandaset"]
+    parts = tables.gap_parts(controls, lookup)["kitti-to-pandaset"]
     assert parts["sensor share"] == pytest.approx(0.75) and parts["gca"] == pytest.approx(0.2)
     # Without the control (the quick variant's plan), no such row, column or line.
     quick = make_plan(load_benchmark(REPO / "pipelines.toml", quick=True))
     plain = tables.table2(quick, _fake_lookup(quick, pq), "kitti-to-nuscenes")
     assert tables.MATCHED_LABEL not in plain and "sensor gap" not in plain
     assert "sensor" not in " ".join(_verdict(quick, _fake_lookup(quick, pq)))
-    worse = _fake_lookup(full, dict(pq, adaptlps=0.12))
-    assert "**It does not** on: kitti-to-nuscenes" in " ".join(_verdict(full, worse))
-    none = tables.table2(full, lambda run, ev: None, "kitti-to-pandaset")
+    worse = _fake_lookup(controls, dict(pq, adaptlps=0.12))
+    assert "**It does not** on: kitti-to-nuscenes" in " ".join(_verdict(controls, worse))
+    none = tables.table2(controls, lambda run, ev: None, "kitti-to-pandaset")
     assert "n/a" in none
 
 
@@ -363,7 +375,7 @@ def test_slow_epochs_are_found_and_their_excess_counted(full, tmp_path):
     assert list(slowed_runs(full, tmp_path)) == [busy]
 
 
-def test_the_gap_taken_apart(full):
+def test_the_gap_taken_apart(controls):
     first = {
         ("kitti-to-nuscenes/source-only/s0", "matched"): 0.05,
         ("kitti-to-nuscenes/adaptlps/s0", "matched"): 0.35,
@@ -378,7 +390,7 @@ def test_the_gap_taken_apart(full):
         v = first.get((run, ev))
         return None if v is None else {"PQ": v}
 
-    text = tables.gap_apart(full, lookup)
+    text = tables.gap_apart(controls, lookup)
     row = next(line for line in text.splitlines() if line.startswith("| kitti-to-nuscenes"))
     # on the source's scenes (0.35 - 0.05) / (0.45 - 0.05); the sensor's share of the target's
     # gap (0.33 - 0.07) / (0.52 - 0.07)
@@ -389,10 +401,10 @@ def test_the_gap_taken_apart(full):
     assert tables.gap_apart(quick, lookup) == ""
 
 
-def test_the_classes_a_source_cannot_label_are_named(full):
+def test_the_classes_a_source_cannot_label_are_named(controls):
     from adaptlps.bench.report import _unlabelled_classes
 
-    missing = _unlabelled_classes(full)
+    missing = _unlabelled_classes(controls)
     want = ["barrier", "construction_vehicle", "traffic_cone", "trailer"]
     assert missing["kitti-to-nuscenes"] == want == missing["kitti-to-pandaset"]
     assert "nuscenes-to-pandaset" not in missing  # nuScenes labels every class

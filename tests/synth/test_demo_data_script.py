@@ -101,3 +101,17 @@ def test_a_sensor_matched_world_is_its_sources(tmp_path):
     for name in ("range", "semantic", "instance"):  # the third sensor sees the same world
         np.testing.assert_array_equal(n[f"hdl64/ideal/{name}"][:], p[f"hdl64/ideal/{name}"][:])
     assert n["hdl64/ideal/mask"][:].mean() > 0.5
+
+
+def test_the_sensor_matched_controls_named_are_the_only_ones_generated(tmp_path):
+    root, env = _tree(tmp_path)
+    wrote = _run(root, env, "--sensor-matched=kitti-as-nuscenes,nuscenes-as-pandaset")
+    names = sorted(line.split("/")[-1] for line in wrote)
+    assert names == ["kitti", "kitti-as-nuscenes", "nuscenes", "nuscenes-as-pandaset", "pandaset"]
+    bad = subprocess.run(
+        ["bash", str(root / "scripts" / "demo-data.sh"), "--sensor-matched=kitti-as-kitti"],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2 and "unknown sensor-matched control kitti-as-kitti" in bad.stderr

@@ -248,6 +248,14 @@ def test_the_data_step_streams_the_script_and_keeps_the_first_timing(tmp_path, w
     script.write_text("exit 3\n")
     with pytest.raises(subprocess.CalledProcessError):
         runner.data()
+    # A plan with sensor-matched controls asks the script for those, no others.
+    from dataclasses import replace
+
+    script.write_text('echo "demo-data: args $*"\n')
+    matched = make_plan(replace(plan.config, sensor_matched={"synth": "synth-matched"}))
+    lines.clear()
+    Runner(matched, tmp_path / "root", log=lines.append, shards=shards).data()
+    assert "demo-data: args --sensor-matched=synth-matched" in lines
 
 
 def test_the_runner_says_what_is_left(tmp_path, write_store):
