@@ -539,6 +539,20 @@ def _gap_parts_lines(plan: Plan, lookup) -> list[str]:
     return out
 
 
+def step_keys(plan: Plan, timings: dict) -> set[str]:
+    """The keys of ``timings.json`` that time a step of this plan.
+
+    A step the plan no longer has (a run or a sensor-matched control taken out of
+    pipelines.toml) keeps its entry in the file, but is no part of what the benchmark costs.
+    """
+    cfg = plan.config
+    keys = {"data"} | {f"preprocess/{p.name}" for p in cfg.pairs}
+    keys |= {f"preprocess/{d}" for d in cfg.sensor_matched.values()}
+    for run in plan.runs:
+        keys |= {f"train/{run.name}"} | {f"eval/{run.name}/{e.name}" for e in run.evals}
+    return keys | {k for k in timings if k.startswith("extra/")}
+
+
 def _result_stamps(runs_dir: Path, names) -> dict[str, str] | None:
     # Each run's result.json digest (it names the commit and the best epoch), None if one is
     # missing: what a drawn figure is tied to.
@@ -655,7 +669,8 @@ def write_report(
     fig_dir.mkdir(parents=True, exist_ok=True)
     # The steps' own wall times, summed: what the benchmark costs, however often it was resumed
     # (a step done by an earlier session keeps that session's time).
-    total = sum(v.get("seconds", 0) for k, v in timings.items() if k != "benchmark")
+    steps = step_keys(plan, timings)
+    total = sum(v.get("seconds", 0) for k, v in timings.items() if k in steps)
     sessions = int(timings.get("benchmark", {}).get("sessions", 1))
     resumed = f"; run in {sessions} sessions (resumed)" if sessions > 1 else ""
     train = dict(cfg.train)

@@ -207,6 +207,9 @@ def test_a_resumed_run_keeps_the_timings_of_steps_it_found_done(tmp_path, write_
     assert rerun.timings["preprocess/synth"]["seconds"] == 12.0
     rerun._timed("preprocess/synth", 9.0, computed={"raycast": 4})  # recomputed: measured again
     assert rerun.timings["preprocess/synth"]["seconds"] == 9.0
+    # Steps the plan no longer has (a control taken out of pipelines.toml) cost it nothing.
+    rerun._timed("train/synth/sensor-matched", 600.0)
+    rerun._timed("preprocess/synth-matched", 60.0)
     report = write_report(plan, shards, with_figures=False, command="report").read_text()
     assert "**Run time:** 0.7 min, the sum of its steps" in report  # 9 s + 30 s
     assert "by `adaptlps-benchmark report` from what the runs left" in report
