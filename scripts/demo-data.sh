@@ -3,6 +3,7 @@
 # (hdl64), an urban target in nuScenes format (hdl32) and a third in PandaSet format (pandar64),
 # each with its ground-truth store. Scale: DEMO_SEQUENCES / DEMO_FRAMES (per dataset), e.g.
 #   DEMO_SCALE=4 scripts/demo-data.sh     # four times the frames
+#   scripts/demo-data.sh kitti nuscenes   # only those named (make demo's pair)
 #   scripts/demo-data.sh --sensor-matched # also the three sensor-matched controls
 #   scripts/demo-data.sh --sensor-matched=kitti-as-nuscenes  # ... or those named (comma-separated)
 # The sensor-matched controls are a source's worlds (same seeds, same trajectories, so the same
@@ -24,8 +25,10 @@ WORLD=$(cat preprocess/synth/*.py shared/sensors.py shared/labels.py | sha256sum
 
 CONTROLS="kitti-as-nuscenes kitti-as-pandaset nuscenes-as-pandaset"
 MATCHED=""
+NAMES=""
 for arg in "$@"; do
   case $arg in
+    kitti|nuscenes|pandaset) NAMES="$NAMES $arg" ;;
     --sensor-matched) MATCHED=$CONTROLS ;;
     --sensor-matched=*)
       MATCHED=${arg#--sensor-matched=}; MATCHED=${MATCHED//,/ }
@@ -35,10 +38,12 @@ for arg in "$@"; do
           *) echo "demo-data: unknown sensor-matched control $name (known: $CONTROLS)" >&2; exit 2 ;;
         esac
       done ;;
-    *) echo "demo-data: unknown argument $arg (known: --sensor-matched[=NAME,...])" >&2; exit 2 ;;
+    *) echo "demo-data: unknown argument $arg (known: kitti, nuscenes, pandaset," \
+         "--sensor-matched[=NAME,...])" >&2; exit 2 ;;
   esac
 done
-wanted() { case " $MATCHED " in *" $1 "*) return 0 ;; *) return 1 ;; esac; }
+NAMES=${NAMES:-kitti nuscenes pandaset}
+wanted() { case " $NAMES $MATCHED " in *" $1 "*) return 0 ;; *) return 1 ;; esac; }
 
 gen() {  # name style sensor format sequences frames seed
   local name=$1 dir="$OUT/$1" stamp="$OUT/.$1.complete"
@@ -60,16 +65,21 @@ start=$(date +%s)
 # 120 pandaset scans. Kitti in-domain, validated on two held-out sequences after 1,600 steps:
 # PQ 36.4 from one training sequence, 39.1 from four (PQ_th 16.6 -> 19.8).
 # Two generators at a time on two cores; `wait PID` propagates a failure.
-gen kitti suburban hdl64 semantickitti 5 50 1 & k=$!
-gen nuscenes urban hdl32 nuscenes 6 40 2 & n=$!
-wait $k; wait $n
-gen pandaset urban pandar64 pandaset 5 30 3
+pids=()
+for world in "kitti suburban hdl64 semantickitti 5 50 1" \
+             "nuscenes urban hdl32 nuscenes 6 40 2" \
+             "pandaset urban pandar64 pandaset 5 30 3"; do
+  # shellcheck disable=SC2086
+  set -- $world
+  wanted "$1" || continue
+  if [ ${#pids[@]} = 2 ]; then wait "${pids[0]}"; pids=("${pids[1]}"); fi
+  gen "$@" & pids+=($!)
+done
 # kitti's worlds as the nuScenes and PandaSet sensors record them, nuscenes's as PandaSet's
 # does; written as their sources are (the same classes, frame intervals and sequence names). A
 # world's extent follows the longest range of the recording and ground-truth sensors, all three
 # presets either way, so each world is its source's to the byte
 # (tests/synth/test_demo_data_script.py). At most two at a time.
-pids=()
 for control in "kitti-as-nuscenes suburban hdl32 semantickitti 5 50 1" \
                "kitti-as-pandaset suburban pandar64 semantickitti 5 50 1" \
                "nuscenes-as-pandaset urban pandar64 nuscenes 6 40 2"; do

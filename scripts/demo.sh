@@ -27,8 +27,8 @@ EPOCH=${DEMO_EPOCH_STEPS:-240}
 start=$(date +%s)
 stamp() { echo "== [$(( $(date +%s) - start )) s] $*"; }
 
-stamp "1/5 synthetic demo datasets"
-scripts/demo-data.sh
+stamp "1/5 synthetic demo datasets (the kitti and nuscenes worlds)"
+scripts/demo-data.sh kitti nuscenes
 
 stamp "2/5 virtual scans and shards: kitti (hdl64) rendered as nuscenes (hdl32)"
 "$BIN/adaptlps-preprocess" virtual-scans --src kitti --tgt nuscenes --workers 2

@@ -115,3 +115,18 @@ def test_the_sensor_matched_controls_named_are_the_only_ones_generated(tmp_path)
         text=True,
     )
     assert bad.returncode == 2 and "unknown sensor-matched control kitti-as-kitti" in bad.stderr
+
+
+def test_the_worlds_named_are_the_only_ones_generated(tmp_path):
+    root, env = _tree(tmp_path)
+    wrote = _run(root, env, "kitti", "nuscenes")  # make demo's pair
+    assert sorted(line.split("/")[-1] for line in wrote) == ["kitti", "nuscenes"]
+    assert [line.split("/")[-1] for line in _run(root, env)] == ["pandaset"]  # the rest
+    assert _run(root, env, "pandaset") == []
+    bad = subprocess.run(
+        ["bash", str(root / "scripts" / "demo-data.sh"), "semantickitti"],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2 and "unknown argument semantickitti" in bad.stderr
