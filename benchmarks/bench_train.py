@@ -3,6 +3,13 @@
     python benchmarks/bench_train.py                      # CPU model, 32x1024, batch 4
     python benchmarks/bench_train.py --model gpu          # on CUDA when present (bf16 autocast)
     python benchmarks/bench_train.py --shards shards/     # also the loader's scans/s
+    python benchmarks/bench_train.py --loss-parts --shards shards/ --widths 512
+        A CPU step taken apart (forward, loss, backward, optimizer) on a batch of the stores,
+        and the Lovasz term alone. Measured on the demo's stores (4 x 32 x 512, 11 classes
+        present; 2 cores, two runs each, the machine's speed drifting 30% between runs): the
+        Lovasz term's forward and backward 80-89 ms with every class sorted down the columns,
+        42-46 ms with the present classes' rows (losses.lovasz_softmax now), the same gradient
+        bit for bit; the loss phase of the step 97-106 -> 44-61 ms.
 
 A training iteration is the full step of the loop: forward, task loss, backward, gradient
 clipping, SGD step. Evaluation is forward, post-processing and the panoptic evaluator on the
@@ -171,6 +178,71 @@ def bench(
     }
 
 
+def loss_parts(B: int, H: int, W: int, steps: int, shards: str | None = None) -> dict:
+    """A CPU training step taken apart: forward, task loss, backward, optimizer (median ms),
+    and the Lovasz loss alone, forward and backward from the network's logits (median ms).
+
+    The batch is the synthetic one (three classes), or with ``shards`` the first training
+    batch the loader makes of those stores (B crops W columns wide)."""
+    from adaptlps.train import losses
+
+    torch.manual_seed(0)
+    cfg = TrainConfig(model=MODEL_PRESETS["cpu"])
+    model = PanopticNet(cfg.model, SPACE.num_classes).to(memory_format=torch.channels_last)
+    opt = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9)
+    if shards:
+        from adaptlps.train.data import ShardSet, compute_stats, select_stores, train_loader
+
+        cfg = TrainConfig(workers=0, batch_size=B, crop_width=W)
+        stores = select_stores(cfg, shards)
+        data = ShardSet(
+            stores.train, compute_stats(stores.train, stores.space), stores.space, cfg.crop_width
+        )
+        batch = next(iter(train_loader(data, None, cfg, 1, 1)))["source"]
+    else:
+        batch = {k: torch.as_tensor(v) for k, v in synthetic_batch(B, H, W).items()}
+    batch["image"] = batch["image"].contiguous(memory_format=torch.channels_last)
+    weights = torch.ones(SPACE.num_classes)
+    weights[0] = 0
+    things = torch.as_tensor(SPACE.thing_mask())
+
+    def step() -> list[float]:
+        t = [time.perf_counter()]
+        out = model(batch["image"])
+        t.append(time.perf_counter())
+        loss, _ = panoptic_loss(out, batch, weights, things)
+        t.append(time.perf_counter())
+        loss.backward()
+        t.append(time.perf_counter())
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        t.append(time.perf_counter())
+        return list(np.diff(t) * 1000)
+
+    for _ in range(3):
+        step()
+    phases = np.median([step() for _ in range(steps)], axis=0)
+    logits = model(batch["image"])["semantic_logits"].detach().requires_grad_(True)
+
+    def lovasz() -> float:
+        t = time.perf_counter()
+        losses.lovasz_softmax(logits.softmax(1), batch["semantic"]).backward()
+        return (time.perf_counter() - t) * 1000
+
+    for _ in range(2):
+        lovasz()
+    return {
+        "input": "x".join(map(str, batch["image"].shape)),
+        **{
+            f"{k}_ms": round(float(v), 1)
+            for k, v in zip(("forward", "loss", "backward", "optimizer"), phases, strict=True)
+        },
+        "lovasz_fwd_bwd_ms": round(float(np.median([lovasz() for _ in range(steps)])), 1),
+        "classes_present": int(torch.unique(batch["semantic"][batch["semantic"] > 0]).numel()),
+        "threads": torch.get_num_threads(),
+    }
+
+
 def bench_loader(shards: str, workers: int, batches: int) -> dict:
     from adaptlps.train.data import ShardSet, compute_stats, select_stores, train_loader
 
@@ -206,7 +278,16 @@ def main() -> None:
         action="store_true",
         help="CPU: also time each of 1 thread, channels_last, bf16 autocast and torch.compile",
     )
+    parser.add_argument(
+        "--loss-parts",
+        action="store_true",
+        help="CPU: a step's forward, loss, backward and optimizer, and the Lovasz loss alone",
+    )
     args = parser.parse_args()
+    if args.loss_parts:
+        row = loss_parts(args.batch, args.height, args.widths[0], max(args.steps, 10), args.shards)
+        print("  ".join(f"{k}={v}" for k, v in row.items()))
+        return
     use_cuda = args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available())
     device = torch.device("cuda" if use_cuda else "cpu")
     rows = [

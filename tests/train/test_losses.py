@@ -39,6 +39,32 @@ def test_lovasz_matches_the_per_class_algorithm():
     )
 
 
+def test_lovasz_over_the_present_classes_only_with_their_gradient():
+    # Labels use 2 of 6 classes: the loss is the reference's, and its gradient that of the
+    # per-class algorithm in torch (nothing reaches the absent classes' errors).
+    torch.manual_seed(1)
+    logits = torch.randn(2, 6, 5, 7, requires_grad=True)
+    labels = torch.where(torch.rand(2, 5, 7) > 0.5, 3, 1)
+    labels[1, 0] = 0  # ignored
+    probs = logits.softmax(1)
+    loss = lovasz_softmax(probs, labels)
+    assert loss.item() == pytest.approx(_lovasz_reference(probs.detach(), labels), abs=1e-5)
+    (grad,) = torch.autograd.grad(loss, probs)
+    p = probs.detach().clone().requires_grad_(True)
+    flat, y = p.permute(0, 2, 3, 1).reshape(-1, 6), labels.reshape(-1)
+    flat, y = flat[y != 0], y[y != 0]
+    per_class = []
+    for c in (1, 3):
+        fg = (y == c).float()
+        err, order = torch.sort((fg - flat[:, c]).abs(), descending=True)
+        fg = fg[order]
+        jac = 1 - (fg.sum() - fg.cumsum(0)) / (fg.sum() + (1 - fg).cumsum(0))
+        per_class.append(err @ torch.cat([jac[:1], jac[1:] - jac[:-1]]))
+    (want,) = torch.autograd.grad(torch.stack(per_class).mean(), p)
+    assert torch.allclose(grad, want, atol=1e-7)
+    assert grad[:, [0, 2, 4, 5]].abs().max() == 0
+
+
 def test_lovasz_is_zero_for_a_perfect_prediction_and_safe_when_all_ignored():
     labels = torch.randint(1, 4, (1, 3, 5))
     probs = torch.nn.functional.one_hot(labels, 4).permute(0, 3, 1, 2).float()
