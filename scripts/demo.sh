@@ -35,7 +35,9 @@ stamp "2/5 virtual scans and shards: kitti (hdl64) rendered as nuscenes (hdl32)"
 
 # Fresh runs every time (the shards above are cached; training is not).
 rm -rf "$RUNS"
-common=(--set "steps_per_epoch=$EPOCH" --set progress=false --set workers=1
+# val_target=false: each epoch evaluates the source's validation scans (model selection) only;
+# the target's numbers come from adaptlps-eval at the end (the same models either way).
+common=(--set "steps_per_epoch=$EPOCH" --set progress=false --set workers=1 --set val_target=false
         --set source_dataset=kitti --set target_dataset=nuscenes
         --set crop_width=512 --set lr_schedule=cosine --set warmup_steps=20)
 

@@ -191,6 +191,10 @@ class TrainConfig:
     patience: int = 5  # evaluations without improvement before stopping; 0 = never stop
     select_metric: str = "auto"  # "split/metric"; auto = source_val/PQ (oracle: target_val/PQ)
     select_on_target_labels: bool = False  # allow target_val selection (leaks target labels)
+    # Evaluate the target's validation scans after each epoch too: the target's curve in the
+    # log (no selection reads it, but the oracle's). false: the source's only, as `make demo`
+    # does (its target numbers come from adaptlps-eval at the end).
+    val_target: bool = True
     # --- losses ---
     lovasz_weight: float = 1.0
     # "focal": the penalty-reduced focal loss of CenterNet on the Gaussian targets (confident
@@ -297,6 +301,11 @@ class TrainConfig:
                 "target backward pass: set target_backward = true or imn_weight > 0"
             )
         split, metric = self.selection
+        if split == "target_val" and not self.val_target:
+            raise ConfigError(
+                f"select_metric={self.select_metric!r} ({self.method}) selects on the target's "
+                "validation scans, which val_target = false leaves out"
+            )
         if split == "target_val" and self.method != "oracle" and not self.select_on_target_labels:
             raise ConfigError(
                 f"select_metric={self.select_metric!r} selects the model on target labels, which "

@@ -370,7 +370,9 @@ def _run_data(cfg: TrainConfig, shards_dir, world: int, stats_dict: dict | None)
         name: ShardSet(infos, stats, space, with_points=cfg.eval_on_points, targets=False)
         for name, infos in (("source_val", stores.source_val), ("target_val", stores.target_val))
     }
-    val_sets = {k: v for k, v in val_sets.items() if len(v)}
+    val_sets = {
+        k: v for k, v in val_sets.items() if len(v) and (cfg.val_target or k != "target_val")
+    }
     calibration = None
     if cfg.calibrates and "target_val" in val_sets:
         if not stores.target_train:

@@ -56,6 +56,12 @@ def test_bad_overrides_are_config_errors(override, message):
         TrainConfig.load(None, [override])
 
 
+def test_a_run_that_selects_on_the_target_evaluates_it():
+    with pytest.raises(ConfigError, match="val_target = false leaves out"):
+        TrainConfig.load(None, ["method=oracle", "val_target=false"])
+    assert TrainConfig.load(None, ["val_target=false"]).selection == ("source_val", "PQ")
+
+
 def test_target_selection_when_asked():
     cfg = TrainConfig.load(None, ["select_on_target_labels=true", "select_metric=target_val/mIoU"])
     assert cfg.selection == ("target_val", "mIoU")

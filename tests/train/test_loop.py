@@ -262,6 +262,11 @@ def test_oracle_and_raw_source_runs(shards_dir, tmp_path):
         "lovasz",
         "task",
     }
+    # val_target = false: the source's validation scans only after each epoch (make demo).
+    quiet = train(
+        _cfg(tmp_path / "quiet", val_target=False, epochs=1, steps_per_epoch=1), shards_dir
+    )
+    assert "source_val" in quiet.history[-1] and "target_val" not in quiet.history[-1]
 
 
 def test_adapter_and_calibration_in_the_loop(shards_dir, tmp_path, monkeypatch):
