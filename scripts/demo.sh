@@ -15,6 +15,10 @@
 # (an evaluation every 80) took 14.4 min, adaptlps target PQ_th 9.8; 2,880/480 (every 240) 14.1
 # min, PQ_th 10.3 (800/160: PQ_th 4.7); with PDC-Lite calibrated on training crops (c42be25)
 # the 2,880/480 model scores PQ 21.0, PQ_th 10.2. From a fresh clone, setup and data add 4.2 min.
+# From fresh clones on one machine (2 cores, its speed drifting 10-15% between runs): 24.6 min
+# (source-only 804 s, fine-tuning 366 s), then with the Lovasz loss on the present classes'
+# rows and only the two worlds it reads 21.9 min (678 s, 340 s), and with val_target=false
+# 22.7 min (704 s, 336 s): adaptlps PQ 21.1, PQ_th 10.2 each time (the same models).
 # Knobs (environment): DEMO_STEPS (source-only steps), DEMO_ADAPT_STEPS, DEMO_EPOCH_STEPS (steps
 # between evaluations), DEMO_RUNS (output dir).
 set -euo pipefail
