@@ -64,27 +64,21 @@ start=$(date +%s)
 # train: 200 kitti scans (4 worlds x 50 frames, 29-40 m of road each), 200 nuscenes keyframes,
 # 120 pandaset scans. Kitti in-domain, validated on two held-out sequences after 1,600 steps:
 # PQ 36.4 from one training sequence, 39.1 from four (PQ_th 16.6 -> 19.8).
+# Then kitti's worlds as the nuScenes and PandaSet sensors record them and nuscenes's as
+# PandaSet's does, when asked: written as their sources are (the same classes, frame intervals
+# and sequence names). A world's extent follows the longest range of the recording and
+# ground-truth sensors, all three presets either way, so each control is its source's world
+# to the byte (tests/synth/test_demo_data_script.py).
 # Two generators at a time on two cores; `wait PID` propagates a failure.
 pids=()
 for world in "kitti suburban hdl64 semantickitti 5 50 1" \
              "nuscenes urban hdl32 nuscenes 6 40 2" \
-             "pandaset urban pandar64 pandaset 5 30 3"; do
+             "pandaset urban pandar64 pandaset 5 30 3" \
+             "kitti-as-nuscenes suburban hdl32 semantickitti 5 50 1" \
+             "kitti-as-pandaset suburban pandar64 semantickitti 5 50 1" \
+             "nuscenes-as-pandaset urban pandar64 nuscenes 6 40 2"; do
   # shellcheck disable=SC2086
   set -- $world
-  wanted "$1" || continue
-  if [ ${#pids[@]} = 2 ]; then wait "${pids[0]}"; pids=("${pids[1]}"); fi
-  gen "$@" & pids+=($!)
-done
-# kitti's worlds as the nuScenes and PandaSet sensors record them, nuscenes's as PandaSet's
-# does; written as their sources are (the same classes, frame intervals and sequence names). A
-# world's extent follows the longest range of the recording and ground-truth sensors, all three
-# presets either way, so each world is its source's to the byte
-# (tests/synth/test_demo_data_script.py). At most two at a time.
-for control in "kitti-as-nuscenes suburban hdl32 semantickitti 5 50 1" \
-               "kitti-as-pandaset suburban pandar64 semantickitti 5 50 1" \
-               "nuscenes-as-pandaset urban pandar64 nuscenes 6 40 2"; do
-  # shellcheck disable=SC2086
-  set -- $control
   wanted "$1" || continue
   if [ ${#pids[@]} = 2 ]; then wait "${pids[0]}"; pids=("${pids[1]}"); fi
   gen "$@" & pids+=($!)

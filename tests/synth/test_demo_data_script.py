@@ -37,6 +37,18 @@ def _run(root: Path, env: dict, *args: str, **extra) -> list[str]:
     return [line for line in out.stdout.splitlines() if "wrote" in line]
 
 
+def _refused(root: Path, env: dict, *args: str) -> str:
+    # The script's stderr for arguments it must refuse (exit status 2).
+    out = subprocess.run(
+        ["bash", str(root / "scripts" / "demo-data.sh"), *args],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 2, out
+    return out.stderr
+
+
 def test_a_changed_world_or_scale_is_regenerated_and_an_unchanged_one_reused(tmp_path):
     root, env = _tree(tmp_path)
     assert len(_run(root, env)) == 3  # kitti, nuscenes, pandaset
@@ -75,13 +87,7 @@ def test_the_sensor_matched_controls_are_generated_only_when_asked(tmp_path):
             assert arg(matched, key) == arg(source, key), (matched, key)
         assert arg(matched, "--sensor") == arg(target, "--sensor") != arg(source, "--sensor")
     assert _run(root, env, "--sensor-matched") == []  # up to date
-    bad = subprocess.run(
-        ["bash", str(root / "scripts" / "demo-data.sh"), "--sensor-matchd"],
-        env=env,
-        capture_output=True,
-        text=True,
-    )
-    assert bad.returncode == 2 and "unknown argument --sensor-matchd" in bad.stderr
+    assert "unknown argument --sensor-matchd" in _refused(root, env, "--sensor-matchd")
 
 
 def test_a_sensor_matched_world_is_its_sources(tmp_path):
@@ -108,13 +114,9 @@ def test_the_sensor_matched_controls_named_are_the_only_ones_generated(tmp_path)
     wrote = _run(root, env, "--sensor-matched=kitti-as-nuscenes,nuscenes-as-pandaset")
     names = sorted(line.split("/")[-1] for line in wrote)
     assert names == ["kitti", "kitti-as-nuscenes", "nuscenes", "nuscenes-as-pandaset", "pandaset"]
-    bad = subprocess.run(
-        ["bash", str(root / "scripts" / "demo-data.sh"), "--sensor-matched=kitti-as-kitti"],
-        env=env,
-        capture_output=True,
-        text=True,
+    assert "unknown sensor-matched control kitti-as-kitti" in _refused(
+        root, env, "--sensor-matched=kitti-as-kitti"
     )
-    assert bad.returncode == 2 and "unknown sensor-matched control kitti-as-kitti" in bad.stderr
 
 
 def test_the_worlds_named_are_the_only_ones_generated(tmp_path):
@@ -123,10 +125,4 @@ def test_the_worlds_named_are_the_only_ones_generated(tmp_path):
     assert sorted(line.split("/")[-1] for line in wrote) == ["kitti", "nuscenes"]
     assert [line.split("/")[-1] for line in _run(root, env)] == ["pandaset"]  # the rest
     assert _run(root, env, "pandaset") == []
-    bad = subprocess.run(
-        ["bash", str(root / "scripts" / "demo-data.sh"), "semantickitti"],
-        env=env,
-        capture_output=True,
-        text=True,
-    )
-    assert bad.returncode == 2 and "unknown argument semantickitti" in bad.stderr
+    assert "unknown argument semantickitti" in _refused(root, env, "semantickitti")
