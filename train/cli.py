@@ -190,7 +190,22 @@ def format_table(metrics: dict, things: tuple[int, ...] = ()) -> str:
             f"{name[:19]:19s} {kind} {pct(c['PQ'])} {pct(c['SQ'])} {pct(c['RQ'])} {pct(c['IoU'])} "
             f"{c['TP']:6d} {c['FP']:6d} {c['FN']:6d}"
         )
+    errors = [
+        (name, _top(c.get("FP_on")), _top(c.get("FN_as")))
+        for name, c in metrics["classes"].items()
+        if c.get("FP_on") or c.get("FN_as")
+    ]
+    if errors:
+        width = max(len(fp) for _, fp, _ in errors)
+        lines.append("-" * len(lines[0]))
+        lines.append("where the errors lie (the first three): each FP on the true class under most")
+        lines.append("of it, each FN as the predicted class over most of it (ignore: as nothing)")
+        lines += [f"{name[:19]:19s} FP on {fp:{width}s}  FN as {fn}" for name, fp, fn in errors]
     return "\n".join(lines)
+
+
+def _top(counts: dict | None, k: int = 3) -> str:
+    return ", ".join(f"{name[:10]} {n}" for name, n in list((counts or {}).items())[:k]) or "-"
 
 
 if __name__ == "__main__":

@@ -14,6 +14,11 @@ implementation that agrees with it to rounding (tests/train/test_metrics.py):
   PQ-dagger is the mean of PQ over things and IoU over stuff;
 - IoU from the confusion matrix of all points, with ground-truth-ignore points dropped.
 
+Beyond the reference, each counted error says where it lies: a false positive the true class
+under most of its points, a false negative the predicted class over most of its points (the
+ignore class where most of it was predicted as nothing), so that spurious thing segments on
+buildings and instances split in two are told apart.
+
 Unlike the reference, ``add`` takes a batch of scans and keeps segments of different scans
 apart (the reference's ``addBatch`` is called once per scan). ``compute`` also returns the same
 means over the classes present (in the ground truth or the predictions), useful when a synthetic
@@ -66,6 +71,8 @@ class PanopticEvaluator:
         self.fn = np.zeros(C, np.int64)
         self.iou_sum = np.zeros(C, np.float64)
         self.seen = np.zeros(C, bool)
+        self.fp_on = np.zeros((C, C), np.int64)  # rows: predicted class, cols: true class under it
+        self.fn_as = np.zeros((C, C), np.int64)  # rows: true class, cols: predicted class over it
         self.scans = 0
 
     def add(self, pred_sem, pred_inst, gt_sem, gt_inst) -> None:
@@ -118,8 +125,16 @@ class PanopticEvaluator:
         p_matched[pi[match]] = True
         g_matched = np.zeros(len(g_area), bool)
         g_matched[gi[match]] = True
-        self.fn += np.bincount(g_cls[~g_matched & (g_area >= self.min_points)], minlength=C)
-        self.fp += np.bincount(p_cls[~p_matched & (p_area >= self.min_points)], minlength=C)
+        fn = ~g_matched & (g_area >= self.min_points)
+        fp = ~p_matched & (p_area >= self.min_points)
+        self.fn += np.bincount(g_cls[fn], minlength=C)
+        self.fp += np.bincount(p_cls[fp], minlength=C)
+        if fp.any():
+            on = _majority(p_seg, g_sem[p_ok], len(p_area), C)
+            self.fp_on += np.bincount(p_cls[fp] * C + on[fp], minlength=C * C).reshape(C, C)
+        if fn.any():
+            over = _majority(g_seg, p_sem, len(g_area), C)  # p_sem is ignore where not p_ok
+            self.fn_as += np.bincount(g_cls[fn] * C + over[fn], minlength=C * C).reshape(C, C)
 
     def compute(self) -> dict:
         """The metrics so far.
@@ -128,7 +143,10 @@ class PanopticEvaluator:
             A dict of floats: ``PQ, SQ, RQ, mIoU, PQ_dagger`` (means over every class but
             ignore), ``PQ_th, SQ_th, RQ_th`` and ``PQ_st, SQ_st, RQ_st, mIoU_st``;
             ``present``: the same means over the classes that occurred;
-            ``classes``: {name: {PQ, SQ, RQ, IoU, TP, FP, FN}} for every class but ignore.
+            ``classes``: {name: {PQ, SQ, RQ, IoU, TP, FP, FN, FP_on, FN_as}} for every class
+            but ignore; ``FP_on`` counts the false positives by the true class under most of
+            each, ``FN_as`` the false negatives by the predicted class over most of each
+            ({class name: count}, most first, classes with none left out).
         """
         tp = self.tp.astype(np.float64)
         sq = self.iou_sum / np.maximum(tp, EPS)
@@ -155,11 +173,17 @@ class PanopticEvaluator:
                 "TP": int(self.tp[c]),
                 "FP": int(self.fp[c]),
                 "FN": int(self.fn[c]),
+                "FP_on": self._by_class(self.fp_on[c]),
+                "FN_as": self._by_class(self.fn_as[c]),
             }
             for c in self.include
         }
         result["scans"] = self.scans
         return result
+
+    def _by_class(self, counts: np.ndarray) -> dict[str, int]:
+        order = np.argsort(-counts, kind="stable")
+        return {self.names[k]: int(counts[k]) for k in order if counts[k] > 0}
 
     def iou_per_class(self) -> np.ndarray:
         """(C,) IoU of every class from the confusion matrix (ground-truth-ignore dropped)."""
@@ -189,6 +213,17 @@ def _segments(scan, sem, inst, C):
     key = (scan * C + sem) * n + compact.reshape(-1)
     uniq, seg, area = np.unique(key, return_inverse=True, return_counts=True)
     return seg.reshape(-1), area, (uniq // n) % C
+
+
+def _majority(seg, cls, n_segments, C):
+    # The most frequent class among each segment's points (ties: the higher class id); every
+    # segment 0..n_segments-1 must have a point.
+    pairs, count = np.unique(seg * C + cls, return_counts=True)
+    order = np.lexsort((count, pairs // C))  # by segment, then by count
+    last = np.r_[pairs[order][1:] // C != pairs[order][:-1] // C, True]
+    majority = np.zeros(n_segments, np.int64)
+    majority[pairs[order][last] // C] = pairs[order][last] % C
+    return majority
 
 
 def _means(pq, sq, rq, iou, include, things, stuff) -> dict:

@@ -4,6 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from adaptlps.train.cli import format_table
 from adaptlps.train.metrics import PanopticEvaluator
 
 IGNORE, PERSON, DOG, GRASS, SKY = range(5)
@@ -85,6 +86,28 @@ def test_toy_example_of_the_panoptic_paper():
     assert out["PQ_dagger"] == pytest.approx(np.mean([pq[0], 0.0, grass_iou, 1.0]), abs=1e-12)
 
 
+def test_each_error_says_where_it_lies():
+    names = ["void", "person", "dog", "grass", "sky"]
+    ev = PanopticEvaluator(5, IGNORE, things=(PERSON, DOG), min_points=1, names=names)
+    ev.add(*_toy_scene())
+    c = ev.compute()["classes"]
+    # p4 lies on grass; g4 was predicted a dog, which is the dog's false positive on a person.
+    assert (c["person"]["FP_on"], c["person"]["FN_as"]) == ({"grass": 1}, {"dog": 1})
+    assert (c["dog"]["FP_on"], c["dog"]["FN_as"]) == ({"person": 1}, {})
+    # A second scan: a person split in two (the larger part matches, the smaller is a false
+    # positive on a person), and one predicted as nothing at all (a false negative as void).
+    sem = np.array([PERSON] * 100 + [PERSON] * 30 + [GRASS] * 50)
+    inst = np.array([1] * 100 + [2] * 30 + [0] * 50)
+    p_sem = np.array([PERSON] * 100 + [IGNORE] * 30 + [GRASS] * 50)
+    p_inst = np.array([7] * 70 + [8] * 30 + [0] * 80)
+    ev.add(p_sem, p_inst, sem, inst)
+    c = ev.compute()["classes"]
+    assert c["person"]["FP_on"] == {"grass": 1, "person": 1}
+    assert c["person"]["FN_as"] == {"dog": 1, "void": 1}
+    assert (c["person"]["FP"], c["person"]["FN"]) == (2, 2)  # as many as they say where
+    assert "FN as void 1, dog 1" in format_table(ev.compute(), things=(PERSON, DOG))
+
+
 def test_min_points_spares_small_unmatched_segments_but_not_small_matches():
     gt_sem = np.array([1] * 5 + [1] * 3 + [2] * 20)
     gt_inst = np.array([1] * 5 + [2] * 3 + [0] * 20)
@@ -146,6 +169,7 @@ def test_batch_keeps_scans_apart_and_equals_adding_one_by_one():
         a["PQ"] == pytest.approx(b["PQ"], abs=1e-12) and a["mIoU"] == b["mIoU"] and batch.scans == 3
     )
     assert (batch.tp == single.tp).all() and (batch.fp == single.fp).all()
+    assert (batch.fp_on == single.fp_on).all() and (batch.fn_as == single.fn_as).all()
     # The same instance id in two scans is two segments: a perfect scan added twice as a batch
     # gives twice its segments as TPs, the two concatenated into one scan only once.
     sem, inst = scans[0][2], scans[0][3]
@@ -212,3 +236,6 @@ def test_agrees_with_the_reference_panoptic_eval(trial):
     stuff_iou = [iou[c] for c in range(11, C)]
     assert out["PQ_dagger"] == pytest.approx(np.mean(things + stuff_iou), abs=1e-6)
     assert reference.pan_tp.sum() > 0  # the random scenes do produce matches
+    # Every counted error says where it lies, once.
+    assert (ours.fp_on.sum(1) == reference.pan_fp).all() and ours.fp.sum() > 0
+    assert (ours.fn_as.sum(1) == reference.pan_fn).all() and ours.fn.sum() > 0
