@@ -18,7 +18,11 @@
 # From fresh clones on one machine (2 cores, its speed drifting 10-15% between runs): 24.6 min
 # (source-only 804 s, fine-tuning 366 s), then with the Lovasz loss on the present classes'
 # rows and only the two worlds it reads 21.9 min (678 s, 340 s), and with val_target=false
-# 22.7 min (704 s, 336 s): adaptlps PQ 21.1, PQ_th 10.2 each time (the same models).
+# 22.7 min (704 s, 336 s): adaptlps PQ 21.1, PQ_th 10.2 each time (the same models). On a
+# faster 2-core machine (AVX-512) the same code takes 13.3 min from a fresh clone (source-only
+# 399 s, fine-tuning 178 s) and trains other models, its float sums differing: adaptlps PQ 19.3,
+# PQ_th 7.7 (source-only 6.9, 2.3), twice the same; thing PQ at this budget spreads over
+# 8.9 +- 2.8 across seeds on the benchmark's pair.
 # Knobs (environment): DEMO_STEPS (source-only steps), DEMO_ADAPT_STEPS, DEMO_EPOCH_STEPS (steps
 # between evaluations), DEMO_RUNS (output dir).
 set -euo pipefail
