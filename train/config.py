@@ -155,6 +155,14 @@ class TrainConfig:
     batch_size: int = 4
     crop_width: int = 768  # random horizontal crops in training; evaluation uses full width
     flip: bool = True
+    # The probability that a labelled training scan's intensity channel is replaced by its mean
+    # (0 after normalisation), so the network also learns to segment from geometry alone:
+    # intensity is the channel that transfers worst between sensors (each answers a material
+    # with its own value, which no per-sensor mapping such as IMN undoes). 0: never. On the
+    # demo pair at the demo's budget (one seed, 2 cores): source-only target PQ 6.9 -> 20.2,
+    # PQ_th 2.3 -> 11.1 at 0.5, but AdaptLPS fine-tuned from that model falls back to 17.9 /
+    # 7.8 (README, "Intensity"); not the default, so the benchmark's runs stand as reported.
+    intensity_dropout: float = 0.0
     center_sigma: float = 2.0  # pixels, of the Gaussian centre heatmap targets
     # > 0: each instance's sigma = max(center_sigma, this x sqrt(its pixels)), so a near object
     # gets a peak as wide as it is; 0: center_sigma for all. 0.15 on the demo pair's oracle
@@ -280,6 +288,8 @@ class TrainConfig:
             )
         if self.nms_kernel < 1 or self.nms_kernel % 2 == 0:
             raise ConfigError(f"nms_kernel must be odd and positive, got {self.nms_kernel}")
+        if not 0 <= self.intensity_dropout <= 1:
+            raise ConfigError(f"intensity_dropout must be in [0, 1], got {self.intensity_dropout}")
         if self.center_sigma_scale < 0:
             raise ConfigError(f"center_sigma_scale must be >= 0, got {self.center_sigma_scale}")
         if self.knn < 0 or self.knn_window < 1 or self.knn_window % 2 == 0:

@@ -450,6 +450,8 @@ class ShardSet:
         space: the label space (for the thing classes of the targets).
         crop_width: training crop width (ignored without augmentation).
         flip: random horizontal flips in training.
+        intensity_dropout: in training, the probability that a scan's intensity channel is set
+            to its normalised mean (0); no draw is taken at 0, so the other draws stay the same.
         sigma: centre heatmap sigma in pixels; sigma_scale: see ``instance_targets``.
         with_points: also return the per-point arrays (evaluation on every point).
         offsets: ``metric`` (3D offsets in metres) or ``pixel`` targets (``instance_targets``).
@@ -466,6 +468,7 @@ class ShardSet:
         space: LabelSpace,
         crop_width: int = 768,
         flip: bool = True,
+        intensity_dropout: float = 0.0,
         sigma: float = 2.0,
         sigma_scale: float = 0.0,
         with_points: bool = False,
@@ -481,6 +484,7 @@ class ShardSet:
         self.things = space.thing_mask()
         self.crop_width = crop_width
         self.flip = flip
+        self.intensity_dropout = intensity_dropout
         self.sigma, self.sigma_scale = sigma, sigma_scale
         self.with_points = with_points and all(
             "point_offset" in _group(s.path) for s in self.stores
@@ -537,6 +541,8 @@ class ShardSet:
         xyz = np.where(mask[None], image[1:4], 0).astype(np.float32)  # metres, after the flip
         image = (image - self.stats.mean[:, None, None]) / self.stats.std[:, None, None]
         image = np.where(mask[None], image, 0).astype(np.float32)
+        if rng is not None and self.intensity_dropout > 0 and rng.random() < self.intensity_dropout:
+            image[INTENSITY_CHANNEL] = 0
         out = {"image": image, "xyz": xyz, "mask": mask, "index": index}
         if self.labels:
             semantic = out["semantic"] = np.where(mask, scan["semantic"], 0)
@@ -572,6 +578,7 @@ def training_set(
         space,
         crop_width=cfg.crop_width,
         flip=cfg.flip,
+        intensity_dropout=cfg.intensity_dropout,
         sigma=cfg.center_sigma,
         sigma_scale=cfg.center_sigma_scale,
         offsets=cfg.offsets,

@@ -233,6 +233,29 @@ def test_flip_mirrors_columns_and_negates_y(shards_dir):
     assert np.allclose(y_flip[valid], -y_plain[:, ::-1][valid], atol=1e-4)
 
 
+def test_intensity_dropout_blanks_the_channel_of_some_training_scans_only(shards_dir):
+    stores = select_stores(TrainConfig(), shards_dir)
+    stats = compute_stats(stores.train, stores.space)
+    whole = dict(crop_width=10_000, flip=False)  # no crop or flip: no other draw
+    plain = ShardSet(stores.train, stats, stores.space, **whole)
+    always = ShardSet(stores.train, stats, stores.space, intensity_dropout=1.0, **whole)
+    half = ShardSet(stores.train, stats, stores.space, intensity_dropout=0.5, **whole)
+    a, b = plain.load(0, np.random.default_rng(0)), always.load(0, np.random.default_rng(0))
+    assert np.abs(a["image"][4]).max() > 0 and (b["image"][4] == 0).all()
+    assert np.array_equal(a["image"][:4], b["image"][:4])  # geometry untouched
+    assert np.array_equal(a["center"], b["center"]) and np.array_equal(a["semantic"], b["semantic"])
+    # At 0 no draw is taken (a run without it draws exactly as before); evaluation never drops.
+    rng = np.random.default_rng(5)
+    state = rng.bit_generator.state
+    plain.load(0, rng)
+    assert rng.bit_generator.state == state
+    assert np.array_equal(always.load(0)["image"], plain.load(0)["image"])
+    dropped = [(half.load(0, np.random.default_rng(k))["image"][4] == 0).all() for k in range(16)]
+    assert 0 < sum(dropped) < 16
+    with pytest.raises(ConfigError, match="intensity_dropout"):
+        TrainConfig(intensity_dropout=1.5)
+
+
 def test_sampler_is_deterministic_resumable_and_disjoint_across_ranks():
     def keys(**kw):
         args = dict(n_train=10, n_target=7, seed=3, batch_size=2, steps_per_epoch=5, total_steps=12)
