@@ -159,9 +159,10 @@ class TrainConfig:
     # (0 after normalisation), so the network also learns to segment from geometry alone:
     # intensity is the channel that transfers worst between sensors (each answers a material
     # with its own value, which no per-sensor mapping such as IMN undoes). 0: never. On the
-    # demo pair at the demo's budget (one seed, 2 cores): source-only target PQ 6.9 -> 20.2,
-    # PQ_th 2.3 -> 11.1 at 0.5, but AdaptLPS fine-tuned from that model falls back to 17.9 /
-    # 7.8 (README, "Intensity"); not the default, so the benchmark's runs stand as reported.
+    # demo pair at the demo's budget (2 cores): source-only target PQ 6.9 -> 20.2, PQ_th
+    # 2.3 -> 11.1 at 0.5 (seed 1: 7.1 -> 24.1, 3.0 -> 14.1), but AdaptLPS fine-tuned from
+    # the seed-0 model falls back to 17.9 / 7.8 (README, "Intensity"); not the default, so the
+    # benchmark's runs stand as reported.
     intensity_dropout: float = 0.0
     center_sigma: float = 2.0  # pixels, of the Gaussian centre heatmap targets
     # > 0: each instance's sigma = max(center_sigma, this x sqrt(its pixels)), so a near object
