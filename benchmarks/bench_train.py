@@ -191,14 +191,13 @@ def loss_parts(B: int, H: int, W: int, steps: int, shards: str | None = None) ->
     model = PanopticNet(cfg.model, SPACE.num_classes).to(memory_format=torch.channels_last)
     opt = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9)
     if shards:
-        from adaptlps.train.data import ShardSet, compute_stats, select_stores, train_loader
+        from adaptlps.train.data import compute_stats, select_stores, train_loader, training_set
 
-        cfg = TrainConfig(workers=0, batch_size=B, crop_width=W)
-        stores = select_stores(cfg, shards)
-        data = ShardSet(
-            stores.train, compute_stats(stores.train, stores.space), stores.space, cfg.crop_width
-        )
-        batch = next(iter(train_loader(data, None, cfg, 1, 1)))["source"]
+        data_cfg = TrainConfig(workers=0, batch_size=B, crop_width=W)
+        stores = select_stores(data_cfg, shards)
+        stats = compute_stats(stores.train, stores.space)
+        data = training_set(stores.train, stats, stores.space, data_cfg)
+        batch = next(iter(train_loader(data, None, data_cfg, 1, 1)))["source"]
     else:
         batch = {k: torch.as_tensor(v) for k, v in synthetic_batch(B, H, W).items()}
     batch["image"] = batch["image"].contiguous(memory_format=torch.channels_last)

@@ -48,6 +48,7 @@ from adaptlps.shared.errors import ConfigError
 from adaptlps.shared.labels import label_space
 from adaptlps.train.calibration import DomainStatistics
 from adaptlps.train.config import ADAPT_METHODS, NO_ADAPTER, TrainConfig
+from adaptlps.train.data import INTENSITY_CHANNEL
 from adaptlps.train.ot import fsot_feature_cost, ms_fsot_loss
 from adaptlps.train.sampling import (
     curriculum_sample,
@@ -67,8 +68,6 @@ __all__ = [
     "log_euclidean_coral",
     "sym_logm",
 ]
-
-INTENSITY_CHANNEL = 4
 
 
 # --- IMN ---------------------------------------------------------------------------------------

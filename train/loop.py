@@ -366,13 +366,14 @@ def _run_data(cfg: TrainConfig, shards_dir, world: int, stats_dict: dict | None)
             f"{len(train_set)} training scans are fewer than one batch "
             f"({cfg.batch_size} x {world} ranks)",
         )
+    splits = [("source_val", stores.source_val)]
+    if cfg.val_target:
+        splits.append(("target_val", stores.target_val))
     val_sets = {
         name: ShardSet(infos, stats, space, with_points=cfg.eval_on_points, targets=False)
-        for name, infos in (("source_val", stores.source_val), ("target_val", stores.target_val))
+        for name, infos in splits
     }
-    val_sets = {
-        k: v for k, v in val_sets.items() if len(v) and (cfg.val_target or k != "target_val")
-    }
+    val_sets = {k: v for k, v in val_sets.items() if len(v)}
     calibration = None
     if cfg.calibrates and "target_val" in val_sets:
         if not stores.target_train:

@@ -219,10 +219,12 @@ def _majority(seg, cls, n_segments, C):
     # The most frequent class among each segment's points (ties: the higher class id); every
     # segment 0..n_segments-1 must have a point.
     pairs, count = np.unique(seg * C + cls, return_counts=True)
-    order = np.lexsort((count, pairs // C))  # by segment, then by count
-    last = np.r_[pairs[order][1:] // C != pairs[order][:-1] // C, True]
+    segment, klass = np.divmod(pairs, C)
+    order = np.lexsort((count, segment))  # by segment, then by count: each segment's top last
+    segment, klass = segment[order], klass[order]
+    last = np.r_[segment[1:] != segment[:-1], True]
     majority = np.zeros(n_segments, np.int64)
-    majority[pairs[order][last] // C] = pairs[order][last] % C
+    majority[segment[last]] = klass[last]
     return majority
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from adaptlps.train.cli import format_table
-from adaptlps.train.metrics import PanopticEvaluator
+from adaptlps.train.metrics import PanopticEvaluator, _majority
 
 IGNORE, PERSON, DOG, GRASS, SKY = range(5)
 
@@ -106,6 +106,16 @@ def test_each_error_says_where_it_lies():
     assert c["person"]["FN_as"] == {"dog": 1, "void": 1}
     assert (c["person"]["FP"], c["person"]["FN"]) == (2, 2)  # as many as they say where
     assert "FN as void 1, dog 1" in format_table(ev.compute(), things=(PERSON, DOG))
+
+
+def test_majority_is_each_segments_most_frequent_class_ties_to_the_higher_id():
+    rng = np.random.default_rng(7)
+    seg = np.r_[np.arange(40), rng.integers(0, 40, 400)]  # every segment has a point
+    cls = rng.integers(0, 4, len(seg))
+    got = _majority(seg, cls, 40, 4)
+    for s in range(40):
+        counts = np.bincount(cls[seg == s], minlength=4)
+        assert got[s] == np.flatnonzero(counts == counts.max())[-1], s
 
 
 def test_min_points_spares_small_unmatched_segments_but_not_small_matches():
