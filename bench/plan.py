@@ -77,6 +77,11 @@ class BenchmarkConfig:
     quick: bool = False
     config_path: Path = Path("pipelines.toml")
 
+    @property
+    def adapt_calibrates(self) -> bool:
+        """True when the AdaptLPS runs are evaluated after PDC-Lite (their ``pdc_lite``)."""
+        return bool({**self.train, **self.adapt}.get("pdc_lite", True))
+
 
 @dataclass(frozen=True)
 class _BenchmarkTable:
@@ -346,6 +351,7 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
                             *(
                                 (
                                     Eval("target-no-calibration", pair.target),
+                                    Eval("target-pdc-lite", pair.target, calibration="pdc-lite"),
                                     *control(seed),
                                     *on_matched(pair, seed),
                                 )
@@ -390,7 +396,10 @@ def make_plan(cfg: BenchmarkConfig) -> Plan:
                     f"{pair.name}/ablation-M3/s{seed}",
                     "adaptlps",
                     settings(
-                        pair, seed, cfg.adapt_steps, **cfg.adapt, ms_fsot=False, pdc_lite=False
+                        pair,
+                        seed,
+                        cfg.adapt_steps,
+                        **{**cfg.adapt, "ms_fsot": False, "pdc_lite": False},
                     ),
                     init_from=so,
                     evals=(

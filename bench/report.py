@@ -355,6 +355,18 @@ def _load_note(plan: Plan, runs_dir: Path) -> str:
     )
 
 
+def _adaptlps_words(cfg) -> str:
+    # How Table II's AdaptLPS rows were evaluated: after PDC-Lite as the paper does, or in the
+    # source batch-norm regime (target_bn = "source"), which PDC-Lite would leave.
+    if cfg.adapt_calibrates:
+        return "AdaptLPS with all its components, after PDC-Lite as the paper does."
+    return (
+        "AdaptLPS with IMN and MS-FSOT (IAS), its target batches normalised with the source "
+        'batch-norm statistics in training (`target_bn = "source"`) and so evaluated without '
+        "PDC-Lite, which would replace them; *AdaptLPS + PDC-Lite* is the same model after it."
+    )
+
+
 def calibration_evaluations(plan: Plan, runs_dir: Path) -> dict[str, tuple[dict, str]]:
     """The main pair's first-seed AdaptLPS run's own target evaluations, by calibration.
 
@@ -750,7 +762,7 @@ def write_report(
         "",
         "Values in %; mean ± std over the seeds where there are several. Gap closed = (method - "
         "no adaptation) / (oracle - no adaptation) in PQ. GCA and UDABP run as published (no IMN, "
-        "no PDC-Lite); AdaptLPS with all its components, after PDC-Lite as the paper does.",
+        "no PDC-Lite); " + _adaptlps_words(cfg),
     ]
     if cfg.sensor_matched:
         L[-1] += (
@@ -817,7 +829,14 @@ def write_report(
             "only (`imn_weight = 0`); its M3 would be M2 itself, since without an adaptation "
             "loss no gradient reaches IMN. The row after it is M6 with the target forward run "
             "without gradient (`target_backward = false`, the cheaper step of the timings): the "
-            "adaptation losses then move the network through the source features only.",
+            "adaptation losses then move the network through the source features only."
+            + (
+                ""
+                if cfg.adapt_calibrates
+                else " M5 and M6 train in the source batch-norm regime "
+                '(`target_bn = "source"`) and are evaluated without PDC-Lite: MS-FSOT\'s share '
+                "is M5 - M3, and M4 is M3 after PDC-Lite."
+            ),
             "",
             tables.table4(plan, lookup),
         ]
@@ -908,11 +927,21 @@ def write_report(
     seeds = f"{n} seeds on the main pair, one elsewhere" if n > 1 else "One seed"
     L += ["## Where this differs from the paper, and why", ""]
     L += [d.format(seeds=seeds, steps=cfg.source_steps, adapt=cfg.adapt_steps) for d in DIFFERENCES]
+    if not cfg.adapt_calibrates:
+        L.append(SOURCE_REGIME)
     tmp = report.with_suffix(".tmp")
     tmp.write_text("\n".join(L) + "\n")
     os.replace(tmp, report)
     return report
 
+
+SOURCE_REGIME = (
+    "- **Batch norm.** The paper's AdaptLPS recalibrates the first batch norm on target scans "
+    "before evaluating (PDC-Lite). Here the adapting runs normalise target batches with the "
+    'source\'s running statistics in training (`target_bn = "source"`) and are evaluated the '
+    "same way, without PDC-Lite, the regime that scored best on the demo pair (README: Batch "
+    "norm); Table II's *AdaptLPS + PDC-Lite* rows measure PDC-Lite on these models."
+)
 
 DIFFERENCES = [
     "- **Data.** Synthetic worlds of a few hundred scans replace SemanticKITTI (23k scans), "

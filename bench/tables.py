@@ -150,7 +150,11 @@ def table2(plan: Plan, lookup: Lookup, pair: str) -> str:
         ("GCA", _seeds(plan, pair, "gca"), "target"),
         ("UDABP", _seeds(plan, pair, "udabp"), "target"),
         ("AdaptLPS", _seeds(plan, pair, "adaptlps"), "target"),
-        ("AdaptLPS without PDC-Lite", _seeds(plan, pair, "adaptlps"), "target-no-calibration"),
+        (
+            ("AdaptLPS without PDC-Lite", _seeds(plan, pair, "adaptlps"), "target-no-calibration")
+            if plan.config.adapt_calibrates
+            else ("AdaptLPS + PDC-Lite", _seeds(plan, pair, "adaptlps"), "target-pdc-lite")
+        ),
         *([(MATCHED_LABEL, matched, "target")] if matched else []),
         ("Target oracle", oracle, "target"),
     ]
@@ -189,7 +193,7 @@ def pdc_lite_effect(plan: Plan, lookup: Lookup) -> dict[str, dict[str, tuple[flo
             "no adaptation": (_mean_pq(lookup, so), _mean_pq(lookup, so, "target-pdc-lite")),
             "adaptlps": (
                 _mean_pq(lookup, ours, "target-no-calibration"),
-                _mean_pq(lookup, ours, "target"),
+                _mean_pq(lookup, ours, "target-pdc-lite"),
             ),
         }
         for name, runs in (("no adaptation", so), ("adaptlps", ours)):
@@ -308,15 +312,17 @@ def table3(plan: Plan, lookup: Lookup) -> str:
     return _table(["Method", *names, "mIoU"], rows)
 
 
-ABLATION = (  # name, (PC, IMN, PDC-Lite, MS-FSOT, IAS), (run kind, evaluation)
+# name, (PC, IMN, PDC-Lite, MS-FSOT, IAS), (run kind, evaluation); a PDC-Lite flag of None is
+# the adapting runs' own (BenchmarkConfig.adapt_calibrates).
+ABLATION = (
     ("M1", (0, 0, 0, 0, 0), ("ablation-M1", "target")),
     ("M2", (1, 0, 0, 0, 0), ("source-only", "target")),
     ("M3", (1, 1, 0, 0, 0), ("ablation-M3", "target")),
     ("M4", (1, 1, 1, 0, 0), ("ablation-M3", "target-pdc-lite")),
-    ("M5", (1, 1, 1, 1, 0), ("ablation-M5", "target")),
-    ("M6", (1, 1, 1, 1, 1), ("adaptlps", "target")),
-    ("M6, IMN end to end", (1, 1, 1, 1, 1), ("ablation-M6-imn-e2e", "target")),
-    ("M6, target forward without gradient", (1, 1, 1, 1, 1), ("ablation-M6-nograd", "target")),
+    ("M5", (1, 1, None, 1, 0), ("ablation-M5", "target")),
+    ("M6", (1, 1, None, 1, 1), ("adaptlps", "target")),
+    ("M6, IMN end to end", (1, 1, None, 1, 1), ("ablation-M6-imn-e2e", "target")),
+    ("M6, target forward without gradient", (1, 1, None, 1, 1), ("ablation-M6-nograd", "target")),
 )
 
 
@@ -326,6 +332,7 @@ def table4(plan: Plan, lookup: Lookup) -> str:
     rows = []
     for name, flags, (kind, ev) in ABLATION:
         runs = [f"{pair}/{kind}/s{seed}" for seed in plan.config.seeds]
+        flags = [plan.config.adapt_calibrates if f is None else f for f in flags]
         cells = [name, *("✓" if f else "" for f in flags)]
         cells += [fmt(_metric_values(lookup, runs, ev, k)) for k in PANOPTIC[:-1]]
         rows.append(cells)

@@ -5,24 +5,14 @@
 #   adaptlps-eval of both on the target validation scans -> the PQ table side by side.
 # Both runs follow a cosine schedule on 512-column crops: source-only from scratch with SGD
 # (0.07, which moved the weights twice as far as AdamW 2e-3 and segmented more things on the
-# demo pair's oracle), the adapting run fine-tuned with AdamW at 5e-4, at which 160 steps move
+# demo pair's oracle), the adapting run fine-tuned with AdamW at 5e-4, at which 480 steps move
 # the weights (Adam at 1e-4 for 80-120 steps capped each weight's change at 0.01, so only IMN's
-# closed-form fit acted). The adapting run keeps target batch-norm
-# statistics (target_bn=domain). Each run prints what it learned (weight movement, every loss
-# term's first and last epoch, the OT plan's mass).
+# closed-form fit acted). The adapting run normalises its target batches with the source's
+# batch-norm statistics, in training and at evaluation (target_bn=source, so no PDC-Lite):
+# README, "Batch norm". Each run prints what it learned (weight movement, every loss term's
+# first and last epoch, the OT plan's mass).
 # The budget: 2,880 steps from scratch and 480 fine-tuning, an evaluation (model selection on
-# source validation) every 240. Measured on 2 cores with the data already made: 2,400/400 steps
-# (an evaluation every 80) took 14.4 min, adaptlps target PQ_th 9.8; 2,880/480 (every 240) 14.1
-# min, PQ_th 10.3 (800/160: PQ_th 4.7); with PDC-Lite calibrated on training crops (c42be25)
-# the 2,880/480 model scores PQ 21.0, PQ_th 10.2. From a fresh clone, setup and data add 4.2 min.
-# From fresh clones on one machine (2 cores, its speed drifting 10-15% between runs): 24.6 min
-# (source-only 804 s, fine-tuning 366 s), then with the Lovasz loss on the present classes'
-# rows and only the two worlds it reads 21.9 min (678 s, 340 s), and with val_target=false
-# 22.7 min (704 s, 336 s): adaptlps PQ 21.1, PQ_th 10.2 each time (the same models). On a
-# faster 2-core machine (AVX-512) the same code takes 13.3 min from a fresh clone (source-only
-# 399 s, fine-tuning 178 s) and trains other models, its float sums differing: adaptlps PQ 19.3,
-# PQ_th 7.7 (source-only 6.9, 2.3), twice the same; thing PQ at this budget spreads over
-# 8.9 +- 2.8 across seeds on the benchmark's pair.
+# source validation) every 240.
 # Knobs (environment): DEMO_STEPS (source-only steps), DEMO_ADAPT_STEPS, DEMO_EPOCH_STEPS (steps
 # between evaluations), DEMO_RUNS (output dir).
 set -euo pipefail
@@ -57,7 +47,7 @@ stamp "4/5 adaptlps-train --method adaptlps (fine-tuned from source-only, $ADAPT
 "$BIN/adaptlps-train" shards --method adaptlps "${common[@]}" \
   --set "epochs=$(( ADAPT_STEPS / EPOCH ))" --set "out_dir=$RUNS/adaptlps" \
   --set "init_from=$RUNS/source-only/best.pt" --set optimizer=adamw --set lr=5e-4 \
-  --set target_bn=domain
+  --set target_bn=source --set pdc_lite=false
 
 stamp "5/5 adaptlps-eval on the target validation scans"
 for m in source-only adaptlps; do

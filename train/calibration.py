@@ -28,6 +28,7 @@ __all__ = [
     "batch_norm_layers",
     "recalibrate_bn",
     "running_stats_kept",
+    "running_stats_used",
     "target_batch_norm",
 ]
 
@@ -250,11 +251,32 @@ def target_batch_norm(model: nn.Module, stats: DomainStatistics | None, target_b
     """How a target batch passes the batch norms in training (``TrainConfig.target_bn``).
 
     ``domain``: the run's target statistics (``stats``) swapped in; ``batch``: the batch's own
-    statistics, leaving the running (source) ones as they are; ``mixed``: as a source batch.
+    statistics, leaving the running (source) ones as they are; ``mixed``: as a source batch;
+    ``source``: the running (source) statistics, as evaluation without calibration uses them.
     """
     if stats is not None:
         return stats.swapped_in(model)
+    if target_bn == "source":
+        return running_stats_used(model)
     return running_stats_kept(model, target_bn == "batch")
+
+
+@contextlib.contextmanager
+def running_stats_used(model: nn.Module):
+    """Batch norms normalise with their running statistics and leave them as they are.
+
+    Target batches in training under ``target_bn = "source"``: they meet the layers exactly as
+    an uncalibrated evaluation will (the batch norms in eval mode, the rest of the network in
+    whatever mode it is), and gradients pass the layers' fixed affine maps.
+    """
+    layers = [m for m in batch_norm_layers(model) if m.training]
+    for m in layers:
+        m.eval()
+    try:
+        yield
+    finally:
+        for m in layers:
+            m.train()
 
 
 @contextlib.contextmanager

@@ -38,7 +38,7 @@ SCHEDULES = ("step", "cosine")
 OT_REG_TYPES = ("entropy", "kl")  # the unbalanced OT entropy's reference measure
 OFFSETS = ("metric", "pixel")
 CENTER_LOSSES = ("focal", "bce", "mse")
-TARGET_BN = ("batch", "mixed", "domain")
+TARGET_BN = ("batch", "mixed", "domain", "source")
 SPLITS = ("source_val", "target_val")
 METRICS = ("PQ", "SQ", "RQ", "mIoU", "PQ_dagger", "PQ_th", "PQ_st")
 # Keys that may differ between a checkpoint and the config resuming it: they change where and how
@@ -126,7 +126,9 @@ class TrainConfig:
     # target features with source statistics; "mixed" lets them move the running statistics
     # too, which mixes the domains in what evaluation uses; "domain" keeps target running
     # statistics of every layer (calibration.DomainStatistics) that target batches move in
-    # training and that evaluation on the target uses: one regime in both.
+    # training and that evaluation on the target uses: one regime in both; "source" normalises
+    # target batches with the running (source) statistics in training, as evaluation does
+    # without calibration: one regime in both, the source's.
     target_bn: str = "batch"
     # The target batch's backward pass: true, the adaptation losses reach the network through
     # both domains' features (as the paper's); false, the target forward runs without gradient
@@ -306,6 +308,11 @@ class TrainConfig:
             raise ConfigError(f"lr must be positive, got {self.lr}")
         if list(self.lr_milestones) != sorted(self.lr_milestones):
             raise ConfigError("lr_milestones must be increasing fractions of the run")
+        if self.target_bn == "source" and self.calibrates:
+            raise ConfigError(
+                'target_bn = "source" trains on target features normalised with the source '
+                "statistics, which PDC-Lite would replace at evaluation: set pdc_lite = false"
+            )
         if not self.target_backward and self.imn and self.imn_weight == 0 and self.adapts:
             raise ConfigError(
                 "imn_weight = 0 trains IMN through the network's losses only, which needs the "

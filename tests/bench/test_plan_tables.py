@@ -1,6 +1,7 @@
 import json
 import math
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -193,9 +194,17 @@ def test_table4_marks_the_components(full):
     text = tables.table4(full, lambda run, ev: None)
     lines = text.splitlines()
     assert lines[2].startswith("| M1 |  |  |  |  |  |")
+    assert lines[5].startswith("| M4 | ✓ | ✓ | ✓ |  |  |")  # M3 after PDC-Lite, whatever the regime
+    # pipelines.toml's adapting runs are not calibrated (target_bn = "source")
+    assert not full.config.adapt_calibrates
+    assert lines[-3].startswith("| M6 | ✓ | ✓ |  | ✓ | ✓ |")
+    assert lines[-2].startswith("| M6, IMN end to end | ✓ | ✓ |  | ✓ | ✓ |")
+    assert lines[-1].startswith("| M6, target forward without gradient | ✓ | ✓ |  | ✓ | ✓ |")
+    calibrated = replace(
+        full, config=replace(full.config, adapt={**full.config.adapt, "pdc_lite": True})
+    )
+    lines = tables.table4(calibrated, lambda run, ev: None).splitlines()
     assert lines[-3].startswith("| M6 | ✓ | ✓ | ✓ | ✓ | ✓ |")
-    assert lines[-2].startswith("| M6, IMN end to end | ✓ | ✓ | ✓ | ✓ | ✓ |")
-    assert lines[-1].startswith("| M6, target forward without gradient | ✓ | ✓ | ✓ | ✓ | ✓ |")
 
 
 def test_settings_keys_are_train_config_fields(full):
@@ -221,7 +230,7 @@ def test_pdc_lite_effect_and_its_section(full, tmp_path):
         pq = {"target": 0.10, "target-pdc-lite": 0.20, "target-no-calibration": 0.40}
         if ev not in pq or not run.startswith(("kitti-to", "nuscenes-to")):
             return None
-        if "/adaptlps/" in run and ev == "target":
+        if "/adaptlps/" in run and ev == "target-pdc-lite":
             return {"PQ": 0.30}
         return {"PQ": pq[ev]}
 

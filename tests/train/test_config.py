@@ -62,6 +62,13 @@ def test_a_run_that_selects_on_the_target_evaluates_it():
     assert TrainConfig.load(None, ["val_target=false"]).selection == ("source_val", "PQ")
 
 
+def test_the_source_regime_is_not_recalibrated():
+    with pytest.raises(ConfigError, match="set pdc_lite = false"):
+        TrainConfig.load(None, ["method=adaptlps", "target_bn=source"])
+    assert TrainConfig.load(None, ["method=adaptlps", "target_bn=source", "pdc_lite=false"])
+    assert TrainConfig.load(None, ["method=source-only", "target_bn=source"])  # not calibrated
+
+
 def test_target_selection_when_asked():
     cfg = TrainConfig.load(None, ["select_on_target_labels=true", "select_metric=target_val/mIoU"])
     assert cfg.selection == ("target_val", "mIoU")

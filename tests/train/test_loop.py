@@ -478,6 +478,27 @@ def test_target_batches_leave_the_running_statistics_alone():
     assert not _same(stats(), before)
 
 
+def test_source_regime_normalises_target_batches_as_evaluation_does():
+    from adaptlps.train.calibration import target_batch_norm
+
+    torch.manual_seed(0)
+    model = PanopticNet(TINY, CHALLENGE16.num_classes).train()
+    model(torch.randn(2, 5, 16, 64))
+    stats = lambda: {k: v.clone() for k, v in model.state_dict().items() if "running" in k}  # noqa: E731
+    before = stats()
+    target = torch.randn(2, 5, 16, 64) * 3 + 1
+    with target_batch_norm(model, None, "source"):
+        out = model(target)
+    out["semantic_logits"].sum().backward()  # gradients pass the fixed affine maps
+    assert _same(stats(), before)
+    assert all(m.training for m in model.bn_layers())  # back in training mode
+    with torch.no_grad():
+        evaluated = model.eval()(target)["semantic_logits"]
+        batch = model.train()(target)["semantic_logits"]
+    assert torch.allclose(evaluated, out["semantic_logits"], atol=1e-5)
+    assert not torch.allclose(batch, out["semantic_logits"], atol=1e-3)
+
+
 def test_imn_gets_its_own_learning_rate():
     from adaptlps.train.adapt import build_adapter
 
