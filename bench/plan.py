@@ -37,7 +37,7 @@ from pathlib import Path
 
 from adaptlps.shared.config import from_table, read_toml
 from adaptlps.shared.errors import ConfigError
-from adaptlps.train.config import ADAPT_METHODS, BASELINE_METHODS, NO_ADAPTER
+from adaptlps.train.config import ADAPT_METHODS, BASELINE_METHODS, NO_ADAPTER, TrainConfig
 
 __all__ = ["BenchmarkConfig", "Eval", "Pair", "Plan", "Run", "load_benchmark", "make_plan"]
 
@@ -80,7 +80,7 @@ class BenchmarkConfig:
     @property
     def adapt_calibrates(self) -> bool:
         """True when the AdaptLPS runs are evaluated after PDC-Lite (their ``pdc_lite``)."""
-        return bool({**self.train, **self.adapt}.get("pdc_lite", True))
+        return bool({**self.train, **self.adapt}.get("pdc_lite", TrainConfig.pdc_lite))
 
 
 @dataclass(frozen=True)

@@ -100,7 +100,9 @@ class TrainConfig:
     imn: bool = True  # intensity mapping network on the target intensity channel
     ms_fsot: bool = True  # multi-scale feature-space unbalanced OT
     ias: bool = True  # instance-aware sampling for OT
-    pdc_lite: bool = True  # recalibrate the first batch norm on target data before evaluating
+    # recalibrate the first batch norm on target data before evaluating (PDC-Lite); off by default,
+    # since target_bn = "source" evaluates with the statistics it trained with (README: Batch norm)
+    pdc_lite: bool = False
     calibrate_baselines: bool = False  # also apply PDC-Lite to source-only and oracle
     ot_scales: tuple[int, ...] = (4, 8, 16, 32)
     ot_weight: float = 0.1
@@ -129,7 +131,7 @@ class TrainConfig:
     # training and that evaluation on the target uses: one regime in both; "source" normalises
     # target batches with the running (source) statistics in training, as evaluation does
     # without calibration: one regime in both, the source's.
-    target_bn: str = "batch"
+    target_bn: str = "source"
     # The target batch's backward pass: true, the adaptation losses reach the network through
     # both domains' features (as the paper's); false, the target forward runs without gradient
     # (a cheaper step: no target backward) and they move it through the source features only.

@@ -6,7 +6,9 @@ from adaptlps.train.config import GPU_MODEL, ModelConfig, TrainConfig, apply_ove
 
 def test_defaults_hold_the_fields_the_adaptation_code_reads():
     cfg = TrainConfig()
-    assert cfg.method == "source-only" and cfg.imn and cfg.ms_fsot and cfg.ias and cfg.pdc_lite
+    assert cfg.method == "source-only" and cfg.imn and cfg.ms_fsot and cfg.ias
+    # one batch-norm regime: target batches meet the source statistics, nothing recalibrated
+    assert cfg.target_bn == "source" and not cfg.pdc_lite and not cfg.calibrates
     assert cfg.ot_scales == (4, 8, 16, 32) and cfg.ot_scale_weights == (1.0, 1.0, 1.0, 1.0)
     assert (cfg.ot_weight, cfg.ot_reg, cfg.ot_reg_m, cfg.ias_samples) == (0.1, 0.1, 1.0, 64)
     assert (cfg.gca_weight, cfg.entropy_weight, cfg.udabp_weight) == (1.0, 0.1, 1.0)
@@ -64,9 +66,9 @@ def test_a_run_that_selects_on_the_target_evaluates_it():
 
 def test_the_source_regime_is_not_recalibrated():
     with pytest.raises(ConfigError, match="set pdc_lite = false"):
-        TrainConfig.load(None, ["method=adaptlps", "target_bn=source"])
-    assert TrainConfig.load(None, ["method=adaptlps", "target_bn=source", "pdc_lite=false"])
-    assert TrainConfig.load(None, ["method=source-only", "target_bn=source"])  # not calibrated
+        TrainConfig.load(None, ["method=adaptlps", "pdc_lite=true"])
+    assert TrainConfig.load(None, ["method=adaptlps", "pdc_lite=true", "target_bn=domain"])
+    assert TrainConfig.load(None, ["method=source-only", "pdc_lite=true"])  # not calibrated
 
 
 def test_target_selection_when_asked():

@@ -289,7 +289,9 @@ def test_adapter_and_calibration_in_the_loop(shards_dir, tmp_path, monkeypatch):
 
     monkeypatch.setattr(adapt.Adapter, "loss", observed_loss)
     monkeypatch.setattr(evaluate, "recalibrate_bn", observed_recalibrate)
-    cfg = _cfg(tmp_path / "adapt", method="adaptlps", pdc_lite=True, imn_lr_scale=10.0)
+    cfg = _cfg(
+        tmp_path / "adapt", method="adaptlps", pdc_lite=True, target_bn="batch", imn_lr_scale=10.0
+    )
     result = train(cfg, shards_dir)
     assert calls["progress"] == [0.0, 0.25, 0.5, 0.75]
     assert calls["calibrated"] == [("first", 8), ("first", 8)]  # target/train, per evaluation
@@ -311,7 +313,14 @@ def test_virtual_scans_are_evaluated_as_the_run_selected_on_them(shards_dir, tmp
     # role "virtual" reads the run's own virtual stores, without the target adapter (IMN maps
     # target intensities): its PQ is the run's logged source_val. With PDC-Lite it recalibrates
     # on the virtual training scans (PDC-Lite's control).
-    cfg = _cfg(tmp_path / "run", method="adaptlps", epochs=1, steps_per_epoch=1, pdc_lite=True)
+    cfg = _cfg(
+        tmp_path / "run",
+        method="adaptlps",
+        epochs=1,
+        steps_per_epoch=1,
+        pdc_lite=True,
+        target_bn="batch",
+    )
     result = train(cfg, shards_dir)
     ckpt = result.out_dir / "last.pt"
     assert load_for_evaluation(ckpt, shards_dir, "none", "target").adapter is not None
@@ -405,7 +414,7 @@ def test_pdc_lite_calibrates_on_target_images_never_their_labels(
         path = f"{full_run[0].out_dir}/last.pt"
         assert load_for_evaluation(path, shards_dir, "pdc-lite", "target").calibration == "pdc-lite"
     else:  # an adapting run's PDC-Lite at each epoch's target evaluation, and its target batches
-        cfg = _cfg(tmp_path / "run", method="adaptlps", epochs=1)
+        cfg = _cfg(tmp_path / "run", method="adaptlps", epochs=1, pdc_lite=True, target_bn="batch")
         assert cfg.calibrates
         train(cfg, shards_dir)
     calibration = {name for path, name in read if "target" in path and "train" in path}
