@@ -14,7 +14,8 @@
 # The budget: 2,880 steps from scratch and 480 fine-tuning, an evaluation (model selection on
 # source validation) every 240. From a fresh clone on a 2-core AVX-512 machine: 14.0 min (setup
 # 1.6, data 69 s, virtual scans 60 s, source-only 409 s, fine-tuning 193 s), adaptlps target PQ
-# 25.4, PQ_th 15.4 (source-only 6.9, 2.3); a slower 2-core machine took 22-25 min.
+# 25.4, PQ_th 15.4 (source-only 6.9, 2.3); a slower 2-core machine took 22-25 min at this
+# budget with the previous recipe (target_bn=domain).
 # Knobs (environment): DEMO_STEPS (source-only steps), DEMO_ADAPT_STEPS, DEMO_EPOCH_STEPS (steps
 # between evaluations), DEMO_RUNS (output dir).
 set -euo pipefail

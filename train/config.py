@@ -164,9 +164,10 @@ class TrainConfig:
     # intensity is the channel that transfers worst between sensors (each answers a material
     # with its own value, which no per-sensor mapping such as IMN undoes). 0: never. On the
     # demo pair at the demo's budget (2 cores): source-only target PQ 6.9 -> 20.2, PQ_th
-    # 2.3 -> 11.1 at 0.5 (seed 1: 7.1 -> 24.1, 3.0 -> 14.1), but AdaptLPS fine-tuned from
-    # the seed-0 model falls back to 17.9 / 7.8 (README, "Intensity"); not the default, so the
-    # benchmark's runs stand as reported.
+    # 2.3 -> 11.1 at 0.5 (seed 1: 7.1 -> 24.1, 3.0 -> 14.1); AdaptLPS fine-tuned from the
+    # seed-0 model in the source batch-norm regime reaches 25.1 / 14.8 with it and 25.4 / 15.4
+    # without (README, "Intensity"), so it is off by default: for a model that meets the
+    # target unadapted.
     intensity_dropout: float = 0.0
     center_sigma: float = 2.0  # pixels, of the Gaussian centre heatmap targets
     # > 0: each instance's sigma = max(center_sigma, this x sqrt(its pixels)), so a near object
